@@ -1,33 +1,55 @@
 """The ``aerograsp`` command.
 
 Errors from the library become one line on stderr and a non-zero exit code (the error type's
-``exit_code``); ``--help`` works on every subcommand.
+``exit_code``); ``--help`` works on every subcommand. Every argument is checked, and every output
+path proven writable, before anything flies.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import logging
 import sys
 from pathlib import Path
 
-from .errors import AerograspError, ConfigError
+from .errors import AerograspError, ConfigError, field_error
 
 BACKENDS = ("auto", "sim", "emulated", "hardware")
 CONTROLLERS = ("adaptive", "asmc", "pid")
 
 
+SEED_MAX = 2**32 - 1  # the simulator's generators take any non-negative integer; 32 bits is plenty and stays printable
+JSON_HELP = "also write the result as JSON to this file (- for standard output; the text then goes to stderr)"
+
+# What each exit code means (README: Commands); an error's own ``exit_code`` is one of these.
+EXIT_CODES = {0: "success", 1: "refused or failed (the daemon said no; an unexpected device answer)",
+              2: "bad input: an argument, a config, a site or a mission file", 3: "a device problem, or doctor found problems",
+              4: "preflight refused arming", 5: "hardware partly attached", 6: "the mission did not complete",
+              7: "no daemon on the control socket", 130: "interrupted"}
+
+
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random process in the simulator")
+    p.add_argument("--seed", type=int, default=0, help=f"seed of every random process in the simulator (0…{SEED_MAX})")
     p.add_argument("--out", type=Path, help="run directory for the log, summary and figures (default: runs/<mission>-<controller>-seed<N>)")
 
 
 def _add_endpoint_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--site", type=Path, help="site file naming where the devices are (default: $AEROGRASP_SITE, "
+                                             "else /etc/aerograsp/site.toml when it exists, else local defaults only)")
     p.add_argument("--mavlink", help="autopilot URL, e.g. serial:///dev/ttyAMA0:921600 or udpin://0.0.0.0:14540")
     p.add_argument("--natnet", help="NatNet server as HOST[:COMMAND_PORT[:DATA_PORT]]")
     p.add_argument("--dynamixel", help="U2D2 serial device")
     p.add_argument("--jrk", help="Jrk G2 serial device")
+
+
+def load_site_from_args(args: argparse.Namespace):
+    """The site of the endpoint options: the site file, then each endpoint flag given."""
+    from .config import ENDPOINT_FLAGS, load_site
+
+    return load_site(args.site, {name: getattr(args, name) for name in ENDPOINT_FLAGS})
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("mission", help="a built-in mission name (see `aerograsp missions`) or a mission TOML file")
     run.add_argument("--backend", choices=BACKENDS, default="auto")
     run.add_argument("--controller", choices=CONTROLLERS, default="adaptive")
-    run.add_argument("--json", type=Path, help="write the run summary as JSON to this file")
+    run.add_argument("--json", type=Path, help=JSON_HELP)
     run.add_argument("--realtime", action="store_true", help="run the simulator at wall-clock pace")
     run.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_run_options(run)
@@ -47,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_ = sub.add_parser("compare", help="the paper's Table I for a mission: each controller on the simulator")
     cmp_.add_argument("mission")
     cmp_.add_argument("--controllers", default="adaptive,asmc", help="comma-separated, e.g. adaptive,asmc,pid")
-    cmp_.add_argument("--json", type=Path)
+    cmp_.add_argument("--json", type=Path, help=JSON_HELP)
     _add_run_options(cmp_)
 
     sub.add_parser("missions", help="list the built-in missions")
@@ -58,19 +80,19 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="rebuild the table and figures from a flight log")
     rep.add_argument("log", type=Path, help="an MCAP flight log (flight.mcap) or its run directory")
     rep.add_argument("--out", type=Path, help="where to write the figures (default: beside the log)")
-    rep.add_argument("--json", type=Path)
+    rep.add_argument("--json", type=Path, help=JSON_HELP)
 
     emu = sub.add_parser("emulate", help="run the plant at wall-clock time behind all four device emulators")
     emu.add_argument("--endpoints-json", type=Path, help="write the emulators' endpoints as JSON to this file")
     emu.add_argument("--mission", help="take the scene (start pose, objects) from this mission (default: empty floor)")
     emu.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
-    emu.add_argument("--seed", type=int, default=0, help="seed of every random process in the simulator")
+    emu.add_argument("--seed", type=int, default=0, help=f"seed of every random process in the simulator (0…{SEED_MAX})")
     emu.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
                      help="override an emulated PX4 parameter (e.g. COM_OBL_RC_ACT=5); repeatable")
 
     doc = sub.add_parser("doctor", help="find the attached devices, talk to each, list every problem with its fix")
     doc.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
-    doc.add_argument("--json", type=Path, help="write the per-device report as JSON to this file")
+    doc.add_argument("--json", type=Path, help=JSON_HELP)
     _add_endpoint_options(doc)
     _add_service_parsers(sub)
     return parser
@@ -81,7 +103,7 @@ def _add_service_parsers(sub) -> None:
     srv.add_argument("--config", type=Path, help="vehicle config TOML (default: the shipped S-650)")
     srv.add_argument("--backend", choices=BACKENDS, default="auto")
     srv.add_argument("--controller", choices=CONTROLLERS, default="adaptive")
-    srv.add_argument("--seed", type=int, default=0, help="seed of every random process in the simulator")
+    srv.add_argument("--seed", type=int, default=0, help=f"seed of every random process in the simulator (0…{SEED_MAX})")
     srv.add_argument("--socket", type=Path, help="control socket (default: $AEROGRASP_SOCKET, else $RUNTIME_DIRECTORY/control.sock, else /run/aerograsp/control.sock)")
     srv.add_argument("--runs-dir", type=Path, help="where each flight's run directory goes (default: $LOGS_DIRECTORY, else runs/)")
     srv.add_argument("--scene", help="sim backend: the mission whose scene the idle simulator shows (default: the first built-in)")
@@ -97,7 +119,7 @@ def _add_service_parsers(sub) -> None:
         if name == "kill":
             cmd.add_argument("--yes", action="store_true", help="do not ask for confirmation")
         if name == "logs":
-            cmd.add_argument("--lines", type=int, default=50)
+            cmd.add_argument("--lines", type=int, default=50, help="how many lines (1…1000)")
     ins = sub.add_parser("install-service", help="install the systemd unit and the udev rules")
     ins.add_argument("--root", type=Path, default=Path("/"), help="install below this root (for packaging and tests)")
     ins.add_argument("--dry-run", action="store_true", help="print what would be done, change nothing")
@@ -106,8 +128,20 @@ def _add_service_parsers(sub) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    stdout = sys.stdout
+    json_to_stdout = isinstance(getattr(args, "json", None), Path) and str(args.json) == "-"
+    _configure_logging(quiet=getattr(args, "quiet", False))
     try:
-        return _dispatch(args)
+        _check_args(args)
+        # With --json -, standard output carries the JSON alone; the text for people goes to stderr.
+        with contextlib.redirect_stdout(sys.stderr) if json_to_stdout else contextlib.nullcontext():
+            code, result = _dispatch(args)
+        if result is not None and getattr(args, "json", None) is not None:
+            from .flightlog import dumps_json_safe
+            from .outputs import write_json
+
+            write_json(args.json, dumps_json_safe(result, indent=2), stdout=stdout)
+        return code
     except AerograspError as exc:
         print(f"aerograsp {args.command}: {exc}", file=sys.stderr)
         return exc.exit_code
@@ -116,43 +150,66 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-def _dispatch(args: argparse.Namespace) -> int:
+def _configure_logging(quiet: bool) -> None:
+    """Warnings (and, unless quiet, notices) of the library and of MAVSDK as plain lines on stderr."""
+    logging.basicConfig(level=logging.ERROR if quiet else logging.WARNING, format="aerograsp: %(name)s: %(message)s",
+                        stream=sys.stderr)
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """Every argument whose limit argparse cannot express, and every output path, before any work."""
+    from .outputs import check_output_file, prepare_output_dir
+
+    seed = getattr(args, "seed", None)
+    if seed is not None and not 0 <= seed <= SEED_MAX:
+        raise field_error("--seed", seed, f"must be an integer within [0, {SEED_MAX}]")
+    lines = getattr(args, "lines", None)
+    if lines is not None and not 1 <= lines <= 1000:
+        raise field_error("--lines", lines, "must be an integer within [1, 1000]")
+    if isinstance(getattr(args, "json", None), Path):
+        check_output_file("--json", args.json)
+    if getattr(args, "endpoints_json", None) is not None:
+        check_output_file("--endpoints-json", args.endpoints_json)
+    if getattr(args, "out", None) is not None:
+        prepare_output_dir("--out", args.out)
+    if hasattr(args, "mavlink"):
+        args.site_config = load_site_from_args(args)  # validated on every backend, used where devices are
+
+
+def _dispatch(args: argparse.Namespace) -> tuple[int, object]:
+    """(exit code, the result that ``--json`` writes, or None)."""
     from . import runner
 
     if args.command == "run":
         summary = runner.run_command(args)
-        return 0 if summary["outcome"] == "completed" else 6
+        return (0 if summary["outcome"] == "completed" else 6), summary
     if args.command == "compare":
-        runner.compare_command(args)
-        return 0
+        return 0, runner.compare_command(args)
     if args.command == "missions":
         from missions import builtin_missions
 
         for name, description in builtin_missions().items():
             print(f"{name:24s} {description}")
-        return 0
+        return 0, None
     if args.command == "validate":
         mission = runner.load_checked_mission(args.file, args.vehicle)
         print(f"{args.file}: valid ({len(mission.steps)} steps, {mission.name})")
-        return 0
+        return 0, None
     if args.command == "report":
-        result = runner.report_command(args)
-        if args.json:
-            args.json.write_text(json.dumps(result, indent=2))
-        return 0
+        return 0, runner.report_command(args)
     if args.command == "emulate":
-        return _emulate(args)
+        return _emulate(args), None
     if args.command == "doctor":
         return _doctor(args)
     if args.command == "serve":
         from .daemon import serve_command
-        return serve_command(args)
+        return serve_command(args), None
     if args.command in ("status", "start", "abort", "kill", "logs"):
         from .daemon import client_command
-        return client_command(args)
+        return client_command(args), None
     if args.command == "install-service":
         from .daemon import install_service
-        return install_service(args.root, dry_run=args.dry_run)
+        return install_service(args.root, dry_run=args.dry_run), None
     raise AssertionError(args.command)
 
 
@@ -184,23 +241,22 @@ def _px4_params(pairs: list[str]) -> dict[str, float]:
     return params
 
 
-def _doctor(args: argparse.Namespace) -> int:
+def _doctor(args: argparse.Namespace) -> tuple[int, dict]:
     """Exit 0 when every device was found without a problem, 3 otherwise."""
-    from .config import load_vehicle
+    from .config import load_vehicle, site_path
     from .wiring import doctor
 
-    endpoints = {k: getattr(args, k) for k in ("mavlink", "natnet", "dynamixel", "jrk") if getattr(args, k)}
-    report = doctor(load_vehicle(args.vehicle), endpoints)
+    site_file = args.site or site_path()
+    print(f"site file  {site_file if site_file is not None else 'none (local defaults; see --site)'}")
+    report = doctor(load_vehicle(args.vehicle), args.site_config)
     for name, device in report.items():
         print(f"{name:10s} {'found' if device['found'] else 'NOT FOUND':9s} {device['where']}")
         for key, value in device["details"].items():
             print(f"    {key}: {value}")
         for problem in device["problems"]:
             print(f"    problem: {problem['problem']}\n      fix: {problem['fix']}")
-    if args.json:
-        args.json.write_text(json.dumps(report, indent=2, default=str))
     healthy = all(d["found"] and not d["problems"] for d in report.values())
-    return 0 if healthy else 3
+    return (0 if healthy else 3), json.loads(json.dumps(report, default=str))
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -23,7 +24,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from .errors import ConfigError, field_error
-from .validation import finite_float, finite_vector
+from .validation import finite_float, finite_vector, mavlink_url, natnet_endpoint, read_text_file
 
 CONFIG_VERSION = 1
 INF = math.inf
@@ -384,18 +385,12 @@ class SafetyConfig(Section):
 
 @dataclass(frozen=True)
 class HardwareConfig(Section):
-    mavlink: str = spec("serial:///dev/ttyAMA0:921600", basis="ASM")
-    natnet_host: str = spec("192.168.1.100", basis="ASM", doc="the Motive PC")
-    natnet_local: str = spec("0.0.0.0", basis="ASM")
-    natnet_multicast: str = spec("239.255.42.99", basis="SRC", doc="Motive's default")
+    """How the vehicle's devices are set up; *where* they are attached is the site's (:class:`SiteConfig`)."""
     natnet_rigid_body: str = spec("uam", basis="ASM", doc="rigid-body name (or numeric id) in Motive")
     natnet_up_axis: str = spec("y", choices=("y", "z"), basis="SRC", doc="Motive streams Y-up by default")
-    dynamixel: str = spec("/dev/aerograsp-u2d2", basis="ASM", doc="the udev symlink of systemd/99-aerograsp.rules")
     dynamixel_baud: int = spec(1_000_000, lo=9600, hi=4_500_000, basis="ASM")
     dynamixel_ids: tuple[str, ...] = spec(("1", "2"), basis="ASM")
-    jrk: str = spec("/dev/aerograsp-jrk", basis="ASM")
     jrk_baud: int = spec(115200, lo=1200, hi=1_000_000, basis="ASM")
-    encoder: str = spec("/dev/input/by-path/platform-rotary@0-event", basis="ASM")
     dynamixel_watchdog_s: float = spec(0.1, lo=0.02, hi=2.54, basis="ASM", doc="servo Bus Watchdog: the servos stop this long after the bus falls silent (20 ms steps)")
     dynamixel_fast_sync_read: bool = spec(False, basis="ASM", doc="Fast Sync Read (one combined reply); needs servo firmware that has it")
     jrk_crc: bool = spec(False, basis="ASM", doc="CRC-7 on every command; must match the Jrk's 'Enable CRC' setting")
@@ -403,8 +398,13 @@ class HardwareConfig(Section):
     jrk_soft_current_limit_a: float = spec(0.35, lo=0.05, hi=3.0, basis="ASM", doc="written to the Jrk's RAM at start, both directions; the only current limit a 21v3 has")
     jrk_max_motor_v: float = spec(6.0, lo=1.0, hi=30.0, basis="SRC", doc="Pololu #2373 is a 6 V motor: the Jrk's max duty is set to this ÷ VIN")
     spool_encoder_counts_per_rev: float = spec(11837.0, lo=1.0, hi=1e7, basis="DER", doc="12 counts per motor rev × 986.41")
-    band_switch: str = spec("", basis="ASM", doc="input device of the band's closed switch; empty: none fitted")
     band_switch_code: int = spec(0x100, lo=0, hi=0x2FF, basis="ASM", doc="EV_KEY or EV_SW code of the switch (0x100 = BTN_0); value 1 = band closed")
+
+
+# Keys that once lived in a vehicle file's [hardware] table and now belong to the site file.
+MOVED_TO_SITE = {"mavlink": "mavlink", "natnet_host": "natnet", "natnet_local": "natnet_local",
+                 "natnet_multicast": "natnet_multicast", "dynamixel": "dynamixel", "jrk": "jrk",
+                 "encoder": "encoder", "band_switch": "band_switch"}
 
 
 @dataclass(frozen=True)
@@ -435,6 +435,84 @@ class VehicleConfig(Section):
         return self.body.mass_kg + self.link1.mass_kg + self.link2.mass_kg
 
 
+@dataclass(frozen=True)
+class SiteConfig(Section):
+    """Where this lab attached the vehicle's devices: the one place that may name a network host.
+
+    Read from the site file (``/etc/aerograsp/site.toml``, or the file ``$AEROGRASP_SITE`` names),
+    each field overridable by the command line's endpoint flags. The shipped defaults name only
+    local device files: nothing on a network is contacted until a lab writes its Motive PC here.
+    """
+    mavlink: str = spec("serial:///dev/ttyAMA0:921600", basis="ASM", doc="the autopilot: the Pi's UART wired to TELEM2")
+    natnet: str = spec("", basis="ASM", doc="the Motive PC as HOST[:COMMAND_PORT[:DATA_PORT]]; empty: not configured, never contacted")
+    natnet_local: str = spec("0.0.0.0", basis="ASM", doc="local address the mocap frames are received on")
+    natnet_multicast: str = spec("239.255.42.99", basis="SRC", doc="Motive's default")
+    dynamixel: str = spec("/dev/aerograsp-u2d2", basis="ASM", doc="the udev symlink of systemd/99-aerograsp.rules")
+    jrk: str = spec("/dev/aerograsp-jrk", basis="ASM", doc="the udev symlink of systemd/99-aerograsp.rules")
+    encoder: str = spec("/dev/input/by-path/platform-rotary@0-event", basis="ASM", doc="spool encoder input device (rotary-encoder overlay)")
+    band_switch: str = spec("", basis="ASM", doc="input device of the band's closed switch; empty: none fitted")
+
+    def check(self) -> None:
+        mavlink_url(f"{_section_path(self)}mavlink", self.mavlink)
+        if self.natnet:
+            natnet_endpoint(f"{_section_path(self)}natnet", self.natnet)
+
+    @property
+    def natnet_configured(self) -> bool:
+        return bool(self.natnet)
+
+    def natnet_server(self) -> tuple[str, int, int | None]:
+        """(host, command port, data port or None); only when :attr:`natnet_configured`."""
+        return natnet_endpoint("natnet", self.natnet)
+
+
+DEFAULT_SITE_PATH = Path("/etc/aerograsp/site.toml")
+SITE_ENV = "AEROGRASP_SITE"
+ENDPOINT_FLAGS = ("mavlink", "natnet", "dynamixel", "jrk")  # the site fields the command line can set
+
+
+def site_path() -> Path | None:
+    """The site file in force: ``$AEROGRASP_SITE`` when set, else /etc/aerograsp/site.toml when it exists."""
+    env = os.environ.get(SITE_ENV, "")
+    if env:
+        return Path(env)
+    return DEFAULT_SITE_PATH if DEFAULT_SITE_PATH.is_file() else None
+
+
+def load_site(path: str | Path | None = None, overrides: Mapping[str, str | None] | None = None) -> SiteConfig:
+    """The validated site: ``path`` (default :func:`site_path`), then the command line's endpoint flags."""
+    p = Path(path) if path is not None else site_path()
+    data: dict[str, Any] = {}
+    if p is not None:
+        data = _read_toml(p, "site file")
+        if not isinstance(data, dict):
+            raise ConfigError(f"site file {p}: must be a TOML table")
+    flags = {k: v for k, v in (overrides or {}).items() if v is not None}
+    unknown = sorted(set(flags) - set(ENDPOINT_FLAGS))
+    if unknown:
+        raise ConfigError(f"endpoint {unknown[0]!r}: unknown (allowed: {', '.join(ENDPOINT_FLAGS)})")
+    for name, value in flags.items():
+        if name == "mavlink":
+            mavlink_url("--mavlink", value)
+        elif name == "natnet":
+            natnet_endpoint("--natnet", value)
+        elif not value.strip():
+            raise field_error(f"--{name}", value, "must name a device file")
+    try:
+        return build_section(SiteConfig, {**data, **flags})
+    except ConfigError as exc:
+        raise ConfigError(f"site file {p}: {exc}" if p is not None else str(exc)) from None
+
+
+def _read_toml(p: Path, what: str) -> Any:
+    """A TOML file's table, or one ConfigError line naming the file and what is wrong with it."""
+    text = read_text_file(what, p)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{what} {p}: not valid TOML ({exc})") from None
+
+
 DEFAULT_VEHICLE = "s650"
 
 
@@ -443,6 +521,13 @@ def vehicle_path(name: str = DEFAULT_VEHICLE) -> Path:
 
 
 def parse_vehicle(data: Mapping[str, Any], source: str = "<mapping>") -> VehicleConfig:
+    hardware = data.get("hardware")
+    if isinstance(hardware, Mapping):
+        moved = sorted(set(hardware) & set(MOVED_TO_SITE))
+        if moved:
+            raise ConfigError(f"{source}: hardware.{moved[0]}: where a device is attached belongs to the site file, "
+                              f"not the vehicle: set {MOVED_TO_SITE[moved[0]]} = ... in {DEFAULT_SITE_PATH} "
+                              f"(or ${SITE_ENV}, or the command line's endpoint flags)")
     try:
         return build_section(VehicleConfig, data)
     except ConfigError as exc:
@@ -452,13 +537,7 @@ def parse_vehicle(data: Mapping[str, Any], source: str = "<mapping>") -> Vehicle
 def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
     """Read and validate a vehicle file (default: the shipped S-650)."""
     p = Path(path) if path is not None else vehicle_path()
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"vehicle config {p}: no such file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"vehicle config {p}: not valid TOML ({exc})") from None
-    return parse_vehicle(data, str(p))
+    return parse_vehicle(_read_toml(p, "vehicle config"), str(p))
 
 
 def with_changes(section: Any, **changes: Any) -> Any:

@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from .app import MOCAP_FORWARD_HZ, Companion, Ports
-from .config import VehicleConfig
+from .config import SiteConfig, VehicleConfig
 from .control_socket import serve as serve_socket
-from .errors import AerograspError, DeviceError
+from .errors import AerograspError, ConfigError, DeviceError
 from .flightlog import FlightLog, dumps_json_safe
 from .loop import FixedRateLoop
 from .sdnotify import Notifier
@@ -62,7 +62,7 @@ class _Idle:
 
 class Daemon:
     def __init__(self, cfg: VehicleConfig, *, backend: str, socket_path: Path, runs_dir: Path, scene_mission,
-                 controller: str = "adaptive", seed: int = 0, endpoints: dict | None = None,
+                 controller: str = "adaptive", seed: int = 0, site: SiteConfig | None = None,
                  notifier: Notifier | None = None):
         self.cfg = cfg
         self.backend = backend
@@ -71,7 +71,7 @@ class Daemon:
         self.scene_mission = scene_mission
         self.controller = controller
         self.seed = seed
-        self.endpoints = endpoints or {}
+        self.site = site if site is not None else SiteConfig()
         self.notifier = notifier or Notifier()
         self.flight: _Flight | None = None
         self.idle: _Idle | None = None
@@ -127,7 +127,7 @@ class Daemon:
         stack = contextlib.AsyncExitStack()
         try:
             backend = stack.enter_context(open_backend(self.backend, self.cfg, self.scene_mission, seed=self.seed,
-                                                       realtime=True, endpoints=self.endpoints))
+                                                       realtime=True, site=self.site))
             p = backend.ports
             for device in (p.pose, p.arm, p.spool):
                 await device.start()
@@ -199,7 +199,7 @@ class Daemon:
             run_dir.mkdir(parents=True, exist_ok=True)
             stack = contextlib.ExitStack()
             backend = stack.enter_context(open_backend(self.backend, self.cfg, mission or self.scene_mission,
-                                                       seed=self.seed, realtime=True, endpoints=self.endpoints))
+                                                       seed=self.seed, realtime=True, site=self.site))
             log = FlightLog(run_dir / "flight.mcap", metadata={
                 "mission": name, "controller": self.controller, "backend": self.backend, "seed": self.seed,
                 "output_mode": self.cfg.control.output_mode, "vehicle": self.cfg.name, "takeover": takeover})
@@ -402,13 +402,11 @@ def serve_command(args) -> int:
 
     cfg = load_vehicle(args.config)
     scene = load_mission(args.scene or next(iter(builtin_missions())), vehicle=cfg)
-    backend = _choose_backend(args.backend, cfg, print)
+    backend = _choose_backend(args.backend, cfg, args.site_config, print)
     logs_dir = os.environ.get("LOGS_DIRECTORY", "").split(":")[0]
     runs_dir = args.runs_dir or (Path(logs_dir) if logs_dir else RUNS_DIR)
-    endpoints = {k: getattr(args, k, None) for k in ("mavlink", "natnet", "dynamixel", "jrk")}
     daemon = Daemon(cfg, backend=backend, socket_path=args.socket or default_socket_path(), runs_dir=runs_dir,
-                    scene_mission=scene, controller=args.controller, seed=args.seed,
-                    endpoints={k: v for k, v in endpoints.items() if v})
+                    scene_mission=scene, controller=args.controller, seed=args.seed, site=args.site_config)
     return asyncio.run(daemon.run())
 
 
@@ -421,7 +419,13 @@ def client_command(args) -> int:
 
     path = args.socket or default_socket_path()
     if args.command == "kill" and not args.yes:
-        answer = input("KILL stops the motors now; a flying vehicle falls. Type 'kill' to confirm: ")
+        request(path, {"cmd": "status"})  # no question asked when there is no daemon to send the kill to
+        if not sys.stdin.isatty():
+            raise ConfigError("kill: no terminal to confirm on; pass --yes to kill without asking")
+        try:
+            answer = input("KILL stops the motors now; a flying vehicle falls. Type 'kill' to confirm: ")
+        except EOFError:
+            answer = ""
         if answer.strip() != "kill":
             print("aerograsp kill: not confirmed, nothing sent", file=sys.stderr)
             return 1

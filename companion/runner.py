@@ -9,7 +9,6 @@ or lands the vehicle).
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import signal
 import sys
@@ -19,9 +18,11 @@ from typing import Callable
 
 from . import __version__
 from .app import Companion, RunResult
-from .config import VehicleConfig, load_vehicle
+from .config import SiteConfig, VehicleConfig, load_vehicle
 from .flightlog import FlightLog, dumps_json_safe
-from .report import DOF_KEYS, PAPER_TABLES, comparison_table, percent_reduction, report_from_log, report_from_logs
+from .report import DOF_KEYS, comparison_table, controller_comparison, find_logs, report_from_log, report_from_logs
+from .report import paper_rows as _paper_rows
+from .outputs import prepare_output_dir
 from .wiring import open_backend
 
 RUNS_DIR = Path("runs")
@@ -34,28 +35,30 @@ def load_checked_mission(name: str, vehicle_path: Path | None = None):
     return load_mission(name, vehicle=cfg)
 
 
-def _choose_backend(requested: str, cfg: VehicleConfig, say: Callable[[str], None]) -> str:
+def _choose_backend(requested: str, cfg: VehicleConfig, site: SiteConfig, say: Callable[[str], None]) -> str:
+    """``auto`` probes where ``site`` says the devices are (the site file and the endpoint flags)."""
     if requested != "auto":
         return requested
     from .wiring import probe_backend
 
-    found = probe_backend(cfg)
+    found = probe_backend(cfg, site)
     if found == "sim":
-        say("aerograsp: no hardware found (no U2D2, Jrk, autopilot or NatNet server): running the simulator")
+        mocap = "NatNet server" if site.natnet_configured else "NatNet server (none configured)"
+        say(f"aerograsp: no hardware found (no U2D2, Jrk, autopilot or {mocap}): running the simulator")
     return found
 
 
 def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = "adaptive", seed: int = 0,
         out_dir: Path | None = None, realtime: bool = False, progress: Callable[[dict], None] | None = None,
-        endpoints: dict | None = None) -> dict:
+        site: SiteConfig | None = None) -> dict:
     """Fly one mission on a backend and write its run directory; returns the summary."""
-    out_dir = Path(out_dir) if out_dir is not None else RUNS_DIR / f"{mission.id.replace(':', '-')}-{controller}-seed{seed}"
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = prepare_output_dir("--out", out_dir if out_dir is not None else
+                                 RUNS_DIR / f"{mission.id.replace(':', '-')}-{controller}-seed{seed}")
     log_path = out_dir / "flight.mcap"
     metadata = {"mission": mission.id, "controller": controller, "backend": backend, "seed": seed,
                 "output_mode": cfg.control.output_mode, "software": __version__, "vehicle": cfg.name}
     wall0 = time.monotonic()
-    with open_backend(backend, cfg, mission, seed=seed, realtime=realtime, endpoints=endpoints) as be:
+    with open_backend(backend, cfg, mission, seed=seed, realtime=realtime, site=site) as be:
         log = FlightLog(log_path, metadata=metadata)
         companion = Companion(cfg, mission, be.ports, controller=controller, log=log, progress=progress, truth=be.truth)
         result = asyncio.run(_run_with_signals(companion))
@@ -113,27 +116,15 @@ def _print_summary(summary: dict) -> None:
     print(f"run directory: {Path(summary['log']).parent}")
 
 
-def _paper_rows(mission_id: str) -> dict:
-    name, _, variant = mission_id.partition(":")
-    table = PAPER_TABLES.get(name, {})
-    if variant:
-        return {variant: table[variant]} if variant in table else {}
-    return table
-
-
 def run_command(args) -> dict:
     cfg = load_vehicle(args.vehicle)
     from missions import load_mission
 
     mission = load_mission(args.mission, vehicle=cfg)
-    backend = _choose_backend(args.backend, cfg, print)
-    endpoints = {k: getattr(args, k, None) for k in ("mavlink", "natnet", "dynamixel", "jrk")}
+    backend = _choose_backend(args.backend, cfg, args.site_config, print)
     summary = fly(cfg, mission, backend=backend, controller=args.controller, seed=args.seed, out_dir=args.out,
-                  realtime=args.realtime, progress=None if args.quiet else _progress_printer(),
-                  endpoints={k: v for k, v in endpoints.items() if v})
+                  realtime=args.realtime, progress=None if args.quiet else _progress_printer(), site=args.site_config)
     _print_summary(summary)
-    if args.json:
-        args.json.write_text(dumps_json_safe(summary, indent=2))
     return summary
 
 
@@ -148,28 +139,27 @@ def compare_command(args) -> dict:
         from .errors import ConfigError
         raise ConfigError(f"--controllers = {args.controllers!r}: each must be one of adaptive, asmc, pid")
     base = args.out or RUNS_DIR / f"compare-{mission.id.replace(':', '-')}-seed{args.seed}"
-    rows, logs = {}, []
+    grasp_expected = any(step.kind == "wait_grasp" for step in mission.steps)
+    flights = {}
     for controller in controllers:
         print(f"flying {mission.id} with {controller} …", flush=True)
-        summary = fly(cfg, mission, backend="sim", controller=controller, seed=args.seed, out_dir=base / controller)
-        rows[controller] = summary["rms"]
-        logs.append(Path(summary["log"]))
-        print(f"  {controller}: {summary['outcome']}", flush=True)
-    report = report_from_logs(logs, base)
-    print(comparison_table(rows, paper_rows=_paper_rows(mission.id)), end="")
+        flights[controller] = fly(cfg, mission, backend="sim", controller=controller, seed=args.seed,
+                                  out_dir=base / controller, progress=_progress_printer(sys.stdout))
+        held = (" · object held" if flights[controller]["grasp"]["held"] else " · object NOT held") if grasp_expected else ""
+        print(f"  {controller}: {flights[controller]['outcome']}{held}", flush=True)
+    comparison = controller_comparison(mission.id, flights, grasp_expected=grasp_expected)
+    report = report_from_logs([Path(s["log"]) for s in flights.values()], base, labels=list(flights),
+                              caveats=comparison.caveats)
+    print(comparison.table, end="")
     print(f"figures: {', '.join(str(p) for p in report.figures)}")
-    reduction = percent_reduction(rows["asmc"], rows["adaptive"]) if {"asmc", "adaptive"} <= rows.keys() else {}
-    result = {"mission": mission.id, "rows": rows, "reduction_pct": reduction, "figures": [str(p) for p in report.figures]}
-    if args.json:
-        args.json.write_text(dumps_json_safe(result, indent=2))
-    return result
+    return {**comparison.summary, "figures": [str(p) for p in report.figures]}
 
 
 def report_command(args) -> dict:
+    """The report of a log, a run directory or a compare directory (each run one level down),
+    written beside them unless ``--out``; returns exactly what report.json holds."""
     path = Path(args.log)
-    if path.is_dir():
-        path = path / "flight.mcap"
-    out = Path(args.out) if args.out else path.parent
-    report = report_from_log(path, out)
-    print(report.table, end="")
-    return json.loads(dumps_json_safe({"rows": report.rms, "figures": [str(p) for p in report.figures]}))
+    out = Path(args.out) if args.out else path if path.is_dir() else path.parent
+    report = report_from_logs(find_logs(path), out)
+    print(report.notice + report.table, end="")
+    return report.summary

@@ -6,11 +6,14 @@ NaN and ±inf are rejected everywhere; each failure names the field, the value a
 from __future__ import annotations
 
 import math
+import os
+import stat
+from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 
-from .errors import InputRejected, field_error
+from .errors import ConfigError, InputRejected, field_error
 
 
 def finite_float(name: str, value: object, lo: float = -math.inf, hi: float = math.inf) -> float:
@@ -39,6 +42,74 @@ def require_finite_array(name: str, value: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise InputRejected(f"{name} = {arr.tolist()!r}: must be finite (NaN and inf are rejected)")
     return arr
+
+
+MAX_INPUT_FILE_BYTES = 4 * 1024 * 1024  # no config or mission file comes near this
+
+
+def read_text_file(what: str, path: str | Path, error: type[ConfigError] = ConfigError) -> str:
+    """The UTF-8 text of a regular file, or one ``error`` naming ``what``, the path and the fault.
+
+    Directories, FIFOs and devices are refused before they are opened, so a careless path can
+    neither block the caller nor read a device."""
+    p = Path(path)
+    try:
+        info = os.stat(p)
+    except FileNotFoundError:
+        raise error(f"{what} {p}: no such file") from None
+    except OSError as exc:
+        raise error(f"{what} {p}: cannot read ({exc.strerror})") from None
+    if stat.S_ISDIR(info.st_mode):
+        raise error(f"{what} {p}: is a directory, not a file")
+    if not stat.S_ISREG(info.st_mode):
+        raise error(f"{what} {p}: not a regular file")
+    if info.st_size > MAX_INPUT_FILE_BYTES:
+        raise error(f"{what} {p}: {info.st_size} bytes, larger than the {MAX_INPUT_FILE_BYTES} allowed")
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise error(f"{what} {p}: cannot read ({exc.strerror})") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(f"{what} {p}: not UTF-8 text (byte {exc.start} is 0x{data[exc.start]:02x})") from None
+
+
+MAVLINK_URL_SCHEMES = ("udpin://", "udpout://", "tcpin://", "tcpout://", "serial://")
+NATNET_COMMAND_PORT = 1510  # SRC: Motive's default command port
+
+
+def mavlink_url(name: str, url: object) -> str:
+    """A MAVSDK connection URL, or a ConfigError saying how to write one."""
+    if not isinstance(url, str) or not url.startswith(MAVLINK_URL_SCHEMES):
+        raise field_error(name, url, "must start with " + ", ".join(MAVLINK_URL_SCHEMES)
+                          + " (bare udp:// is deprecated: use udpin:// to listen, udpout:// to send)")
+    scheme, _, rest = url.partition("://")
+    if scheme == "serial":
+        device, _, baud = rest.rpartition(":")
+        if not device or not baud.isdigit() or int(baud) <= 0:
+            raise field_error(name, url, "a serial URL needs its device and baud rate, e.g. serial:///dev/ttyAMA0:921600")
+    else:
+        host, _, port = rest.rpartition(":")
+        if not port.isdigit() or not 0 < int(port) < 65536:
+            raise field_error(name, url, f"needs a port within 1…65535, e.g. {scheme}://127.0.0.1:14540")
+    return url
+
+
+def natnet_endpoint(name: str, text: object) -> tuple[str, int, int | None]:
+    """``HOST[:COMMAND_PORT[:DATA_PORT]]`` → (host, command port, data port or None: as the server announces)."""
+    if not isinstance(text, str):
+        raise field_error(name, text, "must be a string HOST[:COMMAND_PORT[:DATA_PORT]]")
+    parts = text.strip().split(":")
+    if not parts[0] or len(parts) > 3 or any(c.isspace() for c in parts[0]):
+        raise field_error(name, text, "must be HOST[:COMMAND_PORT[:DATA_PORT]]")
+    ports = []
+    for part in parts[1:]:
+        if not part.isdigit() or not 0 < int(part) < 65536:
+            raise field_error(name, text, "ports must be integers within 1…65535")
+        ports.append(int(part))
+    ports += [None] * (2 - len(ports))
+    return parts[0], ports[0] or NATNET_COMMAND_PORT, ports[1]
 
 
 def one_of(name: str, value: object, allowed: Iterable[str]) -> str:

@@ -13,7 +13,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config import VehicleConfig
+from .config import SiteConfig, VehicleConfig
 from .errors import ConfigError
 from .app import Ports
 
@@ -63,22 +63,25 @@ def sim_backend(cfg: VehicleConfig, mission, seed: int, realtime: bool = False, 
     return Backend("sim", ports, truth=lambda: (world.plant.chi.copy(), world.plant.dchi.copy()), world=world)
 
 
-def _driver_ports(cfg: VehicleConfig, hw, natnet: dict, natnet_local: str) -> Ports:
-    """Every real driver over the devices ``hw`` and ``natnet`` name, on the wall clock."""
+def _driver_ports(cfg: VehicleConfig, site: SiteConfig) -> Ports:
+    """Every real driver over the devices ``site`` names, on the wall clock."""
     from drivers.dynamixel_arm import DynamixelArm
     from drivers.jrk_spool import JrkSpool
     from drivers.mavsdk_link import MavsdkLink
-    from drivers.natnet import NatNetClient, parse_rigid_body_selector
+    from drivers.natnet import NatNetClient
 
     from .loop import WallClock
 
+    if not site.natnet_configured:
+        raise ConfigError("natnet = '': no NatNet server configured for the hardware backend (set natnet in the "
+                          "site file or pass --natnet HOST)")
     clock = WallClock()
-    pose = NatNetClient(natnet["host"], parse_rigid_body_selector(hw.natnet_rigid_body), up_axis=hw.natnet_up_axis,
-                        local_host=natnet_local, command_port=natnet["command_port"],
-                        data_port=natnet.get("data_port"), multicast_group=hw.natnet_multicast, clock=clock.now_s)
-    return Ports(clock=clock, pose=pose, flight=MavsdkLink(cfg, clock, hw.mavlink),
-                 arm=_StartRetried(DynamixelArm(cfg.joints, hw, clock=clock.now_s)),
-                 spool=_StartRetried(JrkSpool(hw, clock=clock.now_s)))
+    hw = cfg.hardware
+    return Ports(clock=clock, pose=NatNetClient.from_site(site, hw, clock=clock.now_s),
+                 flight=MavsdkLink(cfg, clock, site.mavlink),
+                 arm=_StartRetried(DynamixelArm(cfg.joints, hw, site.dynamixel, clock=clock.now_s)),
+                 spool=_StartRetried(JrkSpool(hw, site.jrk, encoder=site.encoder, band_switch=site.band_switch,
+                                              clock=clock.now_s)))
 
 
 SERIAL_START_ATTEMPTS = 3  # ASM: a busy host can miss a status packet while a servo is configured
@@ -129,7 +132,6 @@ def emulated_backend(cfg: VehicleConfig, mission, seed: int):
 
     from sim.emulated import spec_json
 
-    from .config import with_changes
     from .errors import DeviceError
 
     with tempfile.TemporaryDirectory(prefix="aerograsp-emulated-") as tmp:
@@ -150,11 +152,7 @@ def emulated_backend(cfg: VehicleConfig, mission, seed: int):
                                       f"{_last_line(stderr_path)}")
                 time.sleep(0.05)
             endpoints = json.loads(endpoints_path.read_text(encoding="utf-8"))
-            hw = with_changes(cfg.hardware, mavlink=endpoints["mavlink"], dynamixel=endpoints["dynamixel"],
-                              jrk=endpoints["jrk"], encoder=endpoints["encoder"],
-                              band_switch=endpoints.get("band_switch", ""))
-            ports = _driver_ports(cfg, hw, endpoints["natnet"], natnet_local=endpoints["natnet"]["host"])
-            yield Backend("emulated", ports, truth=None, world=None)
+            yield Backend("emulated", _driver_ports(cfg, emulator_site(endpoints)), truth=None, world=None)
         finally:
             process.terminate()
             try:
@@ -164,26 +162,31 @@ def emulated_backend(cfg: VehicleConfig, mission, seed: int):
                 process.wait()
 
 
-def hardware_backend(cfg: VehicleConfig, endpoints: dict | None = None) -> Backend:
-    """The real drivers on the vehicle's devices: ``[hardware]``, each overridable by ``endpoints``."""
-    from drivers.probe import hardware_endpoints
+def emulator_site(endpoints: dict) -> SiteConfig:
+    """The site of the emulators, from the endpoints JSON that ``aerograsp emulate`` writes."""
+    natnet = endpoints["natnet"]
+    return SiteConfig(mavlink=endpoints["mavlink"], natnet=f"{natnet['host']}:{natnet['command_port']}:{natnet['data_port']}",
+                      natnet_local=natnet["host"], dynamixel=endpoints["dynamixel"], jrk=endpoints["jrk"],
+                      encoder=endpoints["encoder"], band_switch=endpoints.get("band_switch", ""))
 
-    hw, natnet = hardware_endpoints(cfg.hardware, endpoints or {})
-    return Backend("hardware", _driver_ports(cfg, hw, natnet, natnet_local=hw.natnet_local), truth=None, world=None)
+
+def hardware_backend(cfg: VehicleConfig, site: SiteConfig) -> Backend:
+    """The real drivers on the devices where ``site`` says they are."""
+    return Backend("hardware", _driver_ports(cfg, site), truth=None, world=None)
 
 
-def probe_backend(cfg: VehicleConfig, endpoints: dict | None = None) -> str:
+def probe_backend(cfg: VehicleConfig, site: SiteConfig) -> str:
     """``auto``: "hardware" when every device answers, "sim" when none does; HardwareMixError otherwise."""
     from drivers.probe import choose_backend, probe_all
 
-    return choose_backend(probe_all(cfg, endpoints or {}))
+    return choose_backend(probe_all(cfg, site))
 
 
-def doctor(cfg: VehicleConfig, endpoints: dict | None = None) -> dict:
+def doctor(cfg: VehicleConfig, site: SiteConfig) -> dict:
     """What is attached, what each device reports, and every problem found with its fix."""
     from drivers.probe import probe_all, report_dict
 
-    return report_dict(probe_all(cfg, endpoints or {}, detailed=True))
+    return report_dict(probe_all(cfg, site, detailed=True))
 
 
 def emulate(cfg: VehicleConfig, mission, seed: int, endpoints_json, px4_params: dict[str, float] | None = None) -> None:
@@ -200,7 +203,7 @@ def emulate(cfg: VehicleConfig, mission, seed: int, endpoints_json, px4_params: 
 
 @contextlib.contextmanager
 def open_backend(name: str, cfg: VehicleConfig, mission, seed: int = 0, realtime: bool = False,
-                 endpoints: dict | None = None):
+                 site: SiteConfig | None = None):
     """Yield the Backend for ``name``; its devices are closed by the Companion that uses them."""
     if name == "sim":
         yield sim_backend(cfg, mission, seed, realtime)
@@ -210,6 +213,6 @@ def open_backend(name: str, cfg: VehicleConfig, mission, seed: int = 0, realtime
             yield backend
         return
     if name == "hardware":
-        yield hardware_backend(cfg, endpoints)
+        yield hardware_backend(cfg, site if site is not None else SiteConfig())
         return
     raise ConfigError(f"backend = {name!r}: not available in this build")

@@ -249,7 +249,7 @@ class Xm430Bus:
         try:
             ok = self.port.setBaudRate(self.baud)
         except Exception as exc:  # pyserial raises SerialException / OSError
-            raise DeviceError(f"hardware.dynamixel = {self.port_name!r}: cannot open ({exc})") from None
+            raise DeviceError(f"dynamixel = {self.port_name!r}: cannot open ({exc})") from None
         if not ok:
             raise DeviceError(f"hardware.dynamixel_baud = {self.baud}: not a rate dynamixel_sdk can set "
                               "(its whitelist stops at 4 Mbps)")
@@ -346,8 +346,8 @@ class Xm430Bus:
 class DynamixelArm:
     """ArmActuator over two XM430-W210-T on Protocol 2.0 (ids ``hardware.dynamixel_ids``)."""
 
-    def __init__(self, joints: JointsConfig, hw: HardwareConfig, *, clock: Callable[[], float] = time.monotonic,
-                 bus: Xm430Bus | None = None):
+    def __init__(self, joints: JointsConfig, hw: HardwareConfig, port: str, *,
+                 clock: Callable[[], float] = time.monotonic, bus: Xm430Bus | None = None):
         self.joints = joints
         self.hw = hw
         self.ids = parse_ids(hw)
@@ -355,7 +355,7 @@ class DynamixelArm:
         self.calibration = joint_calibrations(joints)
         self.limits_rad = (tuple(joints.alpha1_limits_rad), tuple(joints.alpha2_limits_rad))
         self._clock = clock
-        self.bus = bus if bus is not None else Xm430Bus(hw.dynamixel, hw.dynamixel_baud, self.ids,
+        self.bus = bus if bus is not None else Xm430Bus(port, hw.dynamixel_baud, self.ids,
                                                           fast_sync_read=hw.dynamixel_fast_sync_read)
         self._watchdog_units = max(1, min(127, round(hw.dynamixel_watchdog_s / WATCHDOG_UNIT_S)))
         self._stats = LinkStats(extra={"cycles": 0, "watchdog_rearms": 0, "discarded_after_failure": 0,

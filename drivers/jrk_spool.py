@@ -239,7 +239,7 @@ class JrkLink:
         try:
             self._serial = serial.Serial(self.port_name, self.baud, timeout=REPLY_TIMEOUT_S, write_timeout=REPLY_TIMEOUT_S)
         except (serial.SerialException, OSError) as exc:
-            raise DeviceError(f"hardware.jrk = {self.port_name!r}: cannot open ({exc})") from None
+            raise DeviceError(f"jrk = {self.port_name!r}: cannot open ({exc})") from None
         self._serial.reset_input_buffer()
 
     def close(self) -> None:
@@ -293,14 +293,16 @@ class JrkLink:
 # --- the port ---------------------------------------------------------------------------------
 
 class JrkSpool:
-    """SpoolMotor over a Jrk G2 on ``hardware.jrk``, with the encoder and band switch devices."""
+    """SpoolMotor over a Jrk G2 on the serial ``port``, with the encoder and band switch input
+    devices (empty: not fitted)."""
 
-    def __init__(self, hw: HardwareConfig, *, clock: Callable[[], float] = time.monotonic, link: JrkLink | None = None):
+    def __init__(self, hw: HardwareConfig, port: str, *, encoder: str = "", band_switch: str = "",
+                 clock: Callable[[], float] = time.monotonic, link: JrkLink | None = None):
         self.hw = hw
         self._clock = clock
-        self.link = link if link is not None else JrkLink(hw.jrk, hw.jrk_baud, hw.jrk_crc)
-        self.encoder = EvdevReader(hw.encoder) if hw.encoder else None
-        self.band_switch = EvdevReader(hw.band_switch) if hw.band_switch else None
+        self.link = link if link is not None else JrkLink(port, hw.jrk_baud, hw.jrk_crc)
+        self.encoder = EvdevReader(encoder) if encoder else None
+        self.band_switch = EvdevReader(band_switch) if band_switch else None
         self._stats = LinkStats(extra={"cleared_errors": 0, "events": collections.deque(maxlen=20), "encoder": "absent"})
         self._latest: SpoolState | None = None
         self._duty_counts: int | None = None  # None: stopped

@@ -53,6 +53,7 @@ held to at most ``MOCAP_MAX_RATE_HZ``.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import threading
 import time
@@ -61,6 +62,7 @@ from typing import Callable
 
 import numpy as np
 
+from mavsdk import LogLevel, log_subscribe
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
 from mavsdk.autopilot import Autopilot
 from mavsdk.exceptions import MavsdkError
@@ -95,9 +97,8 @@ from companion.types import (
     Setpoint,
     VehicleTelemetry,
 )
-from companion.validation import require_finite_array
+from companion.validation import mavlink_url, require_finite_array
 
-URL_SCHEMES = ("udpin://", "udpout://", "tcpin://", "tcpout://", "serial://")
 MOCAP_MAX_RATE_HZ = 50.0  # EKF2 wants 30–50 Hz of external vision [SRC: PX4 external position estimation]
 _MOCAP_RATE_SLACK_S = 0.001  # a pose handed over up to 1 ms early still goes out (loop jitter)
 MOCAP_POS_STD_M = 0.002  # pose uncertainty declared to EKF2 [ASM: OptiTrack, calibrated room]
@@ -128,16 +129,25 @@ _FLIGHT_MODES = {
 _DIAGONAL_INDICES = (0, 6, 11, 15, 18, 20)
 
 
+_MAVSDK_LOGGER = logging.getLogger("mavsdk")
+_MAVSDK_LEVELS = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.INFO, LogLevel.WARN: logging.WARNING,
+                  LogLevel.ERROR: logging.ERROR}
+
+
+def _log_through_python(level: LogLevel, message: str, file: str | None, line: int) -> bool:
+    _MAVSDK_LOGGER.log(_MAVSDK_LEVELS.get(level, logging.INFO), "%s", message)
+    return True  # MAVSDK's own coloured line on stdout is not printed
+
+
+def route_mavsdk_log() -> None:
+    """MAVSDK's C++ core prints coloured lines straight to stdout; send them through Python's
+    logging instead (logger ``mavsdk``), where the CLI's verbosity applies."""
+    log_subscribe(_log_through_python)
+
+
 def check_url(url: str) -> str:
     """A MAVSDK connection URL this link can use, or a ConfigError saying how to write one."""
-    if not isinstance(url, str) or not url.startswith(URL_SCHEMES):
-        raise field_error("hardware.mavlink", url, "must start with " + ", ".join(URL_SCHEMES)
-                          + " (bare udp:// is deprecated: use udpin:// to listen, udpout:// to send)")
-    if url.startswith("serial://"):
-        device, _, baud = url[len("serial://"):].rpartition(":")
-        if not device or not baud.isdigit():
-            raise field_error("hardware.mavlink", url, "a serial URL needs its baud rate, e.g. serial:///dev/ttyAMA0:921600")
-    return url
+    return mavlink_url("mavlink", url)
 
 
 def pose_covariance() -> list[float]:
@@ -227,10 +237,10 @@ class StallGuard:
 class MavsdkLink:
     """PX4 over MAVSDK 4.x; see the module docstring. Telemetry times are on ``clock``."""
 
-    def __init__(self, cfg: VehicleConfig, clock: Clock, url: str | None = None,
+    def __init__(self, cfg: VehicleConfig, clock: Clock, url: str,
                  mocap_max_rate_hz: float = MOCAP_MAX_RATE_HZ):
         self.cfg = cfg
-        self.url = check_url(url if url is not None else cfg.hardware.mavlink)
+        self.url = check_url(url)
         self.output_mode = OutputMode(cfg.control.output_mode)
         if not (math.isfinite(mocap_max_rate_hz) and 0.0 < mocap_max_rate_hz <= MOCAP_MAX_RATE_HZ):
             raise field_error("mocap_max_rate_hz", mocap_max_rate_hz, f"must be within (0, {MOCAP_MAX_RATE_HZ:g}] Hz")
@@ -263,12 +273,13 @@ class MavsdkLink:
             raise DeviceError(f"flight link {self.url}: closed; make a new link")
         if not (math.isfinite(timeout_s) and timeout_s > 0):
             raise field_error("timeout_s", timeout_s, "must be a positive number of seconds")
+        route_mavsdk_log()
         self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
         try:
             await self._mavsdk.add_any_connection(self.url)
         except MavsdkConnectionError as exc:
             await self.close()
-            raise DeviceError(f"hardware.mavlink = {self.url!r}: cannot open the connection ({exc})") from None
+            raise DeviceError(f"mavlink = {self.url!r}: cannot open the connection ({exc})") from None
         system = await self._mavsdk.first_autopilot(timeout_s)
         if system is None:
             await self.close()

@@ -41,7 +41,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from companion import frames
-from companion.config import HardwareConfig
+from companion.config import HardwareConfig, SiteConfig
 from companion.errors import DeviceError, InputRejected, field_error
 from companion.ports import LinkStats
 from companion.types import PoseSample
@@ -478,7 +478,7 @@ def open_multicast_socket(group: str, port: int, interface_ip: str) -> socket.so
     except ValueError:
         is_multicast = False
     if not is_multicast:
-        raise field_error("hardware.natnet_multicast", group, "must be an IPv4 multicast group (224.0.0.0/4)")
+        raise field_error("natnet_multicast", group, "must be an IPv4 multicast group (224.0.0.0/4)")
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # several clients on one host share the port
@@ -574,9 +574,13 @@ class NatNetClient:
         self._closed = False
 
     @classmethod
-    def from_config(cls, hw: HardwareConfig, clock: Callable[[], float] = time.monotonic) -> NatNetClient:
-        return cls(hw.natnet_host, parse_rigid_body_selector(hw.natnet_rigid_body), up_axis=hw.natnet_up_axis,
-                   local_host=hw.natnet_local, multicast_group=hw.natnet_multicast, clock=clock)
+    def from_site(cls, site: SiteConfig, hw: HardwareConfig, *, clock: Callable[[], float] = time.monotonic,
+                  **options) -> NatNetClient:
+        """The client of the site's Motive server (``site.natnet``, which must be configured)."""
+        host, command_port, data_port = site.natnet_server()
+        return cls(host, parse_rigid_body_selector(hw.natnet_rigid_body), up_axis=hw.natnet_up_axis,
+                   local_host=site.natnet_local, command_port=command_port, data_port=data_port,
+                   multicast_group=site.natnet_multicast, clock=clock, **options)
 
     # --- PoseSource ---------------------------------------------------------------------------
 
@@ -675,7 +679,7 @@ class NatNetClient:
             self._waiting.pop(reply_id, None)
         raise DeviceError(f"NatNet server {self._server_host}:{self._command_port} did not answer {what} within "
                           f"{self._connect_timeout_s:g} s (is Motive running with streaming enabled, and "
-                          f"hardware.natnet_host right?)")
+                          f"the site's natnet right?)")
 
     async def _settle_version(self, info: ServerInfo, multicast: bool) -> None:
         server_version = tuple(info.natnet_version[:2])

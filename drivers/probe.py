@@ -1,13 +1,14 @@
 """What is attached: the U2D2 and the Jrk by USB id, the autopilot by its heartbeat, Motive by a connect.
 
-Four probes run in parallel, each with a short timeout, and only against the configured
-endpoints (``[hardware]``, or the command line's overrides):
+Four probes run in parallel, each with a short timeout, and only against the endpoints of the
+site (:class:`~companion.config.SiteConfig`: the site file, then the command line's flags); an
+endpoint the site leaves empty is reported as not configured and never contacted:
 
 * ``dynamixel``: the U2D2 (FTDI FT232H, 0403:6014 [SRC]) in sysfs, then a ping of each servo
   on the configured port, which gives model number and firmware;
 * ``jrk``: a Pololu Jrk G2 (vendor 1ffb, product by model [SRC: Pololu's USB ids, the +1 of
   each bootloader id]) in sysfs, then a read of its settings and variables on the configured port;
-* ``autopilot``: a MAVLink HEARTBEAT on ``hardware.mavlink`` (for ``udpout://`` the probe
+* ``autopilot``: a MAVLink HEARTBEAT on the site's ``mavlink`` (for ``udpout://`` the probe
   speaks first, as MAVSDK does, so that the vehicle learns where to answer);
 * ``natnet``: NAT_CONNECT answered by NAT_SERVERINFO on the configured host and command port.
 
@@ -29,8 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from companion.config import HardwareConfig, VehicleConfig, with_changes
-from companion.errors import AerograspError, ConfigError, HardwareMixError, field_error
+from companion.config import DEFAULT_SITE_PATH, SITE_ENV, HardwareConfig, SiteConfig, VehicleConfig
+from companion.errors import AerograspError, ConfigError, HardwareMixError
 
 DEVICES = ("dynamixel", "jrk", "autopilot", "natnet")
 SYSFS_ROOT = Path("/sys")
@@ -41,7 +42,6 @@ JRK_G2_PRODUCTS = {"00b7": "18v27", "00b9": "24v21", "00bf": "18v19", "00c1": "2
 
 QUICK_TIMEOUT_S = 1.2  # ASM: PX4 heartbeats at 1 Hz [SRC] and answers a first contact at once
 DETAILED_WINDOW_S = 2.0  # ASM: how long the doctor counts messages and frames for the rates
-NATNET_COMMAND_PORT = 1510  # SRC: Motive's default command port
 MIN_WATCHDOG_FIRMWARE = 38  # SRC: the XM430's Bus Watchdog needs firmware 38 or later
 XM430_W210_MODEL = 1030  # SRC
 MAV_AUTOPILOT_PX4 = 12  # SRC: MAVLink MAV_AUTOPILOT
@@ -69,32 +69,6 @@ class DeviceReport:
     def as_dict(self) -> dict[str, Any]:
         return {"device": self.device, "where": self.where, "found": self.found, "details": self.details,
                 "problems": [{"problem": p.what, "fix": p.fix} for p in self.problems]}
-
-
-# --- endpoints ---------------------------------------------------------------------------------
-
-def parse_natnet_endpoint(text: str) -> dict[str, Any]:
-    """``HOST[:COMMAND_PORT[:DATA_PORT]]`` → host, command_port, data_port (None: as announced)."""
-    parts = text.strip().split(":")
-    if not parts[0] or len(parts) > 3:
-        raise field_error("--natnet", text, "must be HOST[:COMMAND_PORT[:DATA_PORT]]")
-    ports = []
-    for part in parts[1:]:
-        if not part.isdigit() or not 0 < int(part) < 65536:
-            raise field_error("--natnet", text, "ports must be integers within 1…65535")
-        ports.append(int(part))
-    ports += [None] * (2 - len(ports))
-    return {"host": parts[0], "command_port": ports[0] or NATNET_COMMAND_PORT, "data_port": ports[1]}
-
-
-def hardware_endpoints(hw: HardwareConfig, overrides: Mapping[str, str]) -> tuple[HardwareConfig, dict[str, Any]]:
-    """``[hardware]`` with the command line's ``mavlink``/``natnet``/``dynamixel``/``jrk`` applied."""
-    unknown = sorted(set(overrides) - {"mavlink", "natnet", "dynamixel", "jrk"})
-    if unknown:
-        raise ConfigError(f"endpoint {unknown[0]!r}: unknown (allowed: dynamixel, jrk, mavlink, natnet)")
-    natnet = parse_natnet_endpoint(overrides.get("natnet") or hw.natnet_host)
-    changes = {k: overrides[k] for k in ("mavlink", "dynamixel", "jrk") if overrides.get(k)}
-    return with_changes(hw, natnet_host=natnet["host"], **changes), natnet
 
 
 # --- USB, from sysfs ----------------------------------------------------------------------------
@@ -163,26 +137,27 @@ def _retried(read: Callable[[], Any]) -> Any:
 
 # --- the Dynamixel bus ---------------------------------------------------------------------------
 
-def probe_dynamixel(hw: HardwareConfig, usb: UsbDevice | None, detailed: bool) -> DeviceReport:
+def probe_dynamixel(hw: HardwareConfig, port: str, usb: UsbDevice | None, detailed: bool) -> DeviceReport:
     from .dynamixel_arm import (ADDR_BUS_WATCHDOG, ADDR_CURRENT_LIMIT, ADDR_FIRMWARE, ADDR_INPUT_VOLTAGE, ADDR_OPERATING_MODE,
                                 ADDR_RETURN_DELAY, ADDR_TEMPERATURE, Xm430Bus, parse_ids, usb_latency_timer_ms)
 
-    report = DeviceReport("dynamixel", hw.dynamixel, found=usb is not None)
+    report = DeviceReport("dynamixel", port, found=usb is not None)
     if usb is not None:
         report.details.update(_usb_details(usb))
     else:
         report.problem(f"no U2D2 (USB {':'.join(U2D2_USB_ID)}) in sysfs",
                        "plug the U2D2 in; `lsusb` must list 0403:6014")
-    if not os.path.exists(hw.dynamixel):
-        report.problem(f"hardware.dynamixel = {hw.dynamixel!r} does not exist",
-                       "install systemd/99-aerograsp.rules (the /dev/aerograsp-u2d2 link) or pass --dynamixel")
+    if not os.path.exists(port):
+        report.problem(f"dynamixel = {port!r} does not exist",
+                       f"install systemd/99-aerograsp.rules (the /dev/aerograsp-u2d2 link), or set dynamixel in the "
+                       f"site file or pass --dynamixel")
         return report
     ids = parse_ids(hw)
-    bus = Xm430Bus(hw.dynamixel, hw.dynamixel_baud, ids)
+    bus = Xm430Bus(port, hw.dynamixel_baud, ids)
     try:
         bus.open()
     except AerograspError as exc:
-        report.problem(f"cannot open {hw.dynamixel}: {exc}", "add the user to the dialout group; close other programs on the port")
+        report.problem(f"cannot open {port}: {exc}", "add the user to the dialout group; close other programs on the port")
         return report
     try:
         for dxl_id in ids:
@@ -217,7 +192,7 @@ def probe_dynamixel(hw: HardwareConfig, usb: UsbDevice | None, detailed: bool) -
             if servo["firmware"] < MIN_WATCHDOG_FIRMWARE:
                 report.problem(f"servo {dxl_id} firmware {servo['firmware']} has no Bus Watchdog "
                                f"(needs ≥ {MIN_WATCHDOG_FIRMWARE})", "update the firmware with Dynamixel Wizard 2.0")
-        latency_ms = usb_latency_timer_ms(hw.dynamixel)
+        latency_ms = usb_latency_timer_ms(port)
         report.details["usb_latency_timer_ms"] = latency_ms
         if latency_ms is not None and latency_ms > 1:
             report.problem(f"FTDI latency timer = {latency_ms} ms (each bus cycle waits that long)",
@@ -229,10 +204,10 @@ def probe_dynamixel(hw: HardwareConfig, usb: UsbDevice | None, detailed: bool) -
 
 # --- the Jrk G2 ---------------------------------------------------------------------------------
 
-def probe_jrk(hw: HardwareConfig, usb: UsbDevice | None, detailed: bool) -> DeviceReport:
+def probe_jrk(hw: HardwareConfig, port: str, usb: UsbDevice | None, detailed: bool) -> DeviceReport:
     from . import jrk_spool as jrk
 
-    report = DeviceReport("jrk", hw.jrk, found=usb is not None)
+    report = DeviceReport("jrk", port, found=usb is not None)
     if usb is not None:
         report.details.update(_usb_details(usb), model=JRK_G2_PRODUCTS[usb.product_id],
                               firmware=_firmware_from_bcd(usb.bcd_device))
@@ -242,15 +217,16 @@ def probe_jrk(hw: HardwareConfig, usb: UsbDevice | None, detailed: bool) -> Devi
     else:
         report.problem(f"no Pololu Jrk G2 (USB {POLOLU_VENDOR_ID}:{'/'.join(JRK_G2_PRODUCTS)}) in sysfs",
                        "plug the Jrk in; `lsusb` must list a 1ffb device")
-    if not os.path.exists(hw.jrk):
-        report.problem(f"hardware.jrk = {hw.jrk!r} does not exist",
-                       "install systemd/99-aerograsp.rules (the /dev/aerograsp-jrk link) or pass --jrk")
+    if not os.path.exists(port):
+        report.problem(f"jrk = {port!r} does not exist",
+                       "install systemd/99-aerograsp.rules (the /dev/aerograsp-jrk link), or set jrk in the site file "
+                       "or pass --jrk")
         return report
-    link = jrk.JrkLink(hw.jrk, hw.jrk_baud, hw.jrk_crc)
+    link = jrk.JrkLink(port, hw.jrk_baud, hw.jrk_crc)
     try:
         link.open()
     except AerograspError as exc:
-        report.problem(f"cannot open {hw.jrk}: {exc}", "add the user to the dialout group; close the Jrk utility")
+        report.problem(f"cannot open {port}: {exc}", "add the user to the dialout group; close the Jrk utility")
         return report
     try:
         t0 = time.monotonic()
@@ -271,7 +247,7 @@ def probe_jrk(hw: HardwareConfig, usb: UsbDevice | None, detailed: bool) -> Devi
         crc = bool(options & jrk.OPTIONS_BYTE1_CRC)
         report.details.update(crc=crc, input_mode=input_mode, feedback_mode=feedback, serial_timeout_s=timeout_s)
     except AerograspError as exc:
-        report.problem(f"the Jrk on {hw.jrk} did not answer ({exc})",
+        report.problem(f"the Jrk on {port} did not answer ({exc})",
                        f"set its serial mode to UART at {hw.jrk_baud} baud (hardware.jrk_baud) in the Jrk G2 "
                        "Configuration Utility, and check hardware.jrk_crc")
         return report
@@ -310,27 +286,27 @@ def _param_value(msg) -> float:
     return float(struct.unpack("<i", struct.pack("<f", msg.param_value))[0])
 
 
-def probe_autopilot(cfg: VehicleConfig, hw: HardwareConfig, detailed: bool, timeout_s: float) -> DeviceReport:
+def probe_autopilot(cfg: VehicleConfig, url: str, detailed: bool, timeout_s: float) -> DeviceReport:
     from pymavlink import mavutil
     from pymavlink.dialects.v20 import common as mavlink
 
     from companion.preflight import REQUIRED_PARAMS, parameter_problems
 
-    report = DeviceReport("autopilot", hw.mavlink)
+    report = DeviceReport("autopilot", url)
     try:
-        device, baud = _mavutil_device(hw.mavlink)
+        device, baud = _mavutil_device(url)
     except ConfigError as exc:
-        report.problem(str(exc), "fix hardware.mavlink or --mavlink")
+        report.problem(str(exc), "fix mavlink in the site file or --mavlink")
         return report
     if baud and not os.path.exists(device):
         report.problem(f"serial port {device} does not exist",
-                       "enable the UART (dtoverlay) and wire TELEM2, or fix hardware.mavlink / --mavlink")
+                       "enable the UART (README: Raspberry Pi) and wire TELEM2, or set mavlink in the site file / --mavlink")
         return report
     try:
         conn = mavutil.mavlink_connection(device, baud=baud or 115200, source_system=COMPANION_SYSID,
                                           source_component=COMPANION_COMPID, dialect="common", autoreconnect=False)
     except (OSError, ValueError) as exc:
-        report.problem(f"cannot open {hw.mavlink}: {exc}", "check the URL and that no other program holds the port")
+        report.problem(f"cannot open {url}: {exc}", "check the URL and that no other program holds the port")
         return report
     try:
         def say_hello() -> None:
@@ -346,7 +322,7 @@ def probe_autopilot(cfg: VehicleConfig, hw: HardwareConfig, detailed: bool, time
             elif msg is None:
                 say_hello()
         if heartbeat is None:
-            report.problem(f"no autopilot HEARTBEAT on {hw.mavlink} within {timeout_s:g} s",
+            report.problem(f"no autopilot HEARTBEAT on {url} within {timeout_s:g} s",
                            "power the flight controller; check the wiring, baud rate and MAV_x_CONFIG of TELEM2")
             return report
         report.found = True
@@ -395,22 +371,28 @@ def _autopilot_details(conn, mavlink, report: DeviceReport, cfg: VehicleConfig, 
 
 # --- Motive -------------------------------------------------------------------------------------
 
-async def probe_natnet(hw: HardwareConfig, natnet: Mapping[str, Any], detailed: bool, timeout_s: float) -> DeviceReport:
-    from .natnet import NatNetClient, parse_rigid_body_selector
+NOT_CONFIGURED = "not configured"
 
-    where = f"{natnet['host']}:{natnet['command_port']}"
-    report = DeviceReport("natnet", where)
-    client = NatNetClient(natnet["host"], parse_rigid_body_selector(hw.natnet_rigid_body), up_axis=hw.natnet_up_axis,
-                          local_host=hw.natnet_local, command_port=natnet["command_port"],
-                          data_port=natnet.get("data_port"), multicast_group=hw.natnet_multicast,
-                          connect_timeout_s=timeout_s)
+
+async def probe_natnet(hw: HardwareConfig, site: SiteConfig, detailed: bool, timeout_s: float) -> DeviceReport:
+    from .natnet import NatNetClient
+
+    if not site.natnet_configured:
+        report = DeviceReport("natnet", NOT_CONFIGURED)
+        report.problem("no NatNet server configured: the mocap is not contacted",
+                       f"name the Motive PC as natnet = \"HOST\" in the site file ({DEFAULT_SITE_PATH}, or the file "
+                       f"${SITE_ENV} names), or pass --natnet HOST[:COMMAND_PORT[:DATA_PORT]]")
+        return report
+    host, command_port, _ = site.natnet_server()
+    report = DeviceReport("natnet", f"{host}:{command_port}")
+    client = NatNetClient.from_site(site, hw, connect_timeout_s=timeout_s)
     try:
         await client.start()
     except (AerograspError, OSError) as exc:
         info = client.server_info
         if info is None:
             report.problem(str(exc), "start Motive with streaming on (Edit → Settings → Streaming), and check "
-                                     "hardware.natnet_host / --natnet and the firewall (UDP 1510, 1511)")
+                                     "natnet in the site file / --natnet and the firewall (UDP 1510, 1511)")
             return report
         report.found = True
         _server_details(report, info)
@@ -444,18 +426,18 @@ def _server_details(report: DeviceReport, info) -> None:
 
 # --- all four ------------------------------------------------------------------------------------
 
-def probe_all(cfg: VehicleConfig, overrides: Mapping[str, str] | None = None, *, detailed: bool = False,
+def probe_all(cfg: VehicleConfig, site: SiteConfig, *, detailed: bool = False,
               sysfs_root: Path = SYSFS_ROOT, timeout_s: float = QUICK_TIMEOUT_S) -> dict[str, DeviceReport]:
-    """Probe the four devices in parallel; the result is keyed by :data:`DEVICES`."""
-    hw, natnet = hardware_endpoints(cfg.hardware, overrides or {})
+    """Probe the four devices where ``site`` says they are, in parallel; keyed by :data:`DEVICES`."""
+    hw = cfg.hardware
     usb = usb_devices(sysfs_root)
 
     async def everything() -> list[DeviceReport]:
         return await asyncio.gather(
-            asyncio.to_thread(_guarded, "dynamixel", hw.dynamixel, probe_dynamixel, hw, find_u2d2(usb), detailed),
-            asyncio.to_thread(_guarded, "jrk", hw.jrk, probe_jrk, hw, find_jrk(usb), detailed),
-            asyncio.to_thread(_guarded, "autopilot", hw.mavlink, probe_autopilot, cfg, hw, detailed, timeout_s),
-            probe_natnet(hw, natnet, detailed, timeout_s))
+            asyncio.to_thread(_guarded, "dynamixel", site.dynamixel, probe_dynamixel, hw, site.dynamixel, find_u2d2(usb), detailed),
+            asyncio.to_thread(_guarded, "jrk", site.jrk, probe_jrk, hw, site.jrk, find_jrk(usb), detailed),
+            asyncio.to_thread(_guarded, "autopilot", site.mavlink, probe_autopilot, cfg, site.mavlink, detailed, timeout_s),
+            probe_natnet(hw, site, detailed, timeout_s))
 
     return {r.device: r for r in _run(everything())}
 
@@ -498,15 +480,3 @@ def choose_backend(reports: Mapping[str, DeviceReport]) -> str:
 
 def report_dict(reports: Mapping[str, DeviceReport]) -> dict[str, Any]:
     return {name: reports[name].as_dict() for name in DEVICES}
-
-
-def format_report(reports: Mapping[str, DeviceReport]) -> str:
-    lines = []
-    for name in DEVICES:
-        r = reports[name]
-        lines.append(f"{name:10s} {'found' if r.found else 'NOT FOUND':9s} {r.where}")
-        for key, value in r.details.items():
-            lines.append(f"    {key}: {value}")
-        for p in r.problems:
-            lines.append(f"    problem: {p.what}\n      fix: {p.fix}")
-    return "\n".join(lines) + "\n"

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from companion.config import VehicleConfig
 from companion.errors import MissionError
+from companion.validation import read_text_file
 
 from .schema import Mission, MissionObject, parse_mission_text
 from .sequencer import MissionSequencer, validate_timeline
@@ -66,11 +67,10 @@ def _read(name_or_path: str | Path, variant: str | None) -> tuple[str, str, str 
         if named_variant and variant is not None and variant != named_variant:
             raise MissionError(f"variant = {variant!r}: conflicts with {name_or_path!r}")
         files = _builtin_files()
+        if stem not in files and Path(name_or_path).exists():
+            return read_text_file("mission file", name_or_path, MissionError), name_or_path, variant
         if stem not in files:
             raise MissionError(f"mission {name_or_path!r}: no such built-in mission (built-in: {', '.join(builtin_missions())})")
         return files[stem].read_text(encoding="utf-8"), f"builtin:{stem}", named_variant or variant
     path = Path(name_or_path)
-    try:
-        return path.read_text(encoding="utf-8"), str(path), variant
-    except FileNotFoundError:
-        raise MissionError(f"mission file {path}: no such file") from None
+    return read_text_file("mission file", path, MissionError), str(path), variant

@@ -32,8 +32,8 @@ async def emulated_arm(mode: str = "current", alpha0=(0.2, 1.0), fast: bool = Fa
     joints = with_changes(JOINTS, mode=mode)
     model = Xm430ArmModel(with_changes(CFG, joints=joints), alpha0_rad=alpha0)
     emulator = DynamixelEmulator(model, joints, advance=model.step_to, **emulator_kwargs).start()
-    hw = with_changes(CFG.hardware, dynamixel=emulator.port_path, dynamixel_fast_sync_read=fast)
-    arm = DynamixelArm(joints, hw)
+    hw = with_changes(CFG.hardware, dynamixel_fast_sync_read=fast)
+    arm = DynamixelArm(joints, hw, emulator.port_path)
     try:
         await arm.start()
         yield arm, emulator, model

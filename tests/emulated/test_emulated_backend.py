@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.config import load_vehicle
+from companion.config import SiteConfig, load_vehicle
 from drivers import probe
 
 pytestmark = pytest.mark.timeout(60)
@@ -46,9 +46,9 @@ def test_emulate_writes_endpoints_that_answer_and_stops_on_sigterm(tmp_path):
         assert Path(endpoints["encoder"]).exists()
 
         natnet = endpoints["natnet"]
-        reports = probe.probe_all(load_vehicle(), {
-            "mavlink": endpoints["mavlink"], "natnet": f"127.0.0.1:{natnet['command_port']}",
-            "dynamixel": endpoints["dynamixel"], "jrk": endpoints["jrk"]}, detailed=True, timeout_s=3.0)
+        site = SiteConfig(mavlink=endpoints["mavlink"], natnet=f"127.0.0.1:{natnet['command_port']}",
+                          natnet_local="127.0.0.1", dynamixel=endpoints["dynamixel"], jrk=endpoints["jrk"])
+        reports = probe.probe_all(load_vehicle(), site, detailed=True, timeout_s=3.0)
         autopilot, mocap, arm, spool = (reports[k] for k in ("autopilot", "natnet", "dynamixel", "jrk"))
 
         assert autopilot.found and autopilot.details["autopilot"] == probe.MAV_AUTOPILOT_PX4

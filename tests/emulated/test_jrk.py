@@ -35,10 +35,10 @@ async def emulated_spool(supply_v: float = 7.4, encoder: bool = True, band_switc
     emulator = JrkG2Emulator(bench, advance=bench.step_to, crc=crc, serial_timeout_s=serial_timeout_s,
                              encoder_counts_per_rev=CFG.hardware.spool_encoder_counts_per_rev if encoder else None,
                              **emulator_kwargs).start()
-    hw = with_changes(CFG.hardware, jrk=emulator.port_path, encoder=emulator.encoder_path,
-                      band_switch=emulator.band_switch_path if band_switch else "",
-                      jrk_crc=crc if driver_crc is None else driver_crc, jrk_serial_timeout_max_s=serial_timeout_max_s)
-    spool = JrkSpool(hw)
+    hw = with_changes(CFG.hardware, jrk_crc=crc if driver_crc is None else driver_crc,
+                      jrk_serial_timeout_max_s=serial_timeout_max_s)
+    spool = JrkSpool(hw, emulator.port_path, encoder=emulator.encoder_path,
+                     band_switch=emulator.band_switch_path if band_switch else "")
     try:
         await spool.start()
         yield spool, emulator, bench

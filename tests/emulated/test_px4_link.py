@@ -106,7 +106,7 @@ def test_start_timeout_names_the_url_and_the_timeout():
 def test_connection_urls_are_checked_before_connecting():
     assert check_url("serial:///dev/ttyAMA0:921600") == "serial:///dev/ttyAMA0:921600"
     for bad in ("udp://:14540", "serial:///dev/ttyAMA0", "/dev/ttyAMA0", "tcp://1.2.3.4:5760"):
-        with pytest.raises(ConfigError, match="hardware.mavlink"):
+        with pytest.raises(ConfigError, match="mavlink = "):
             check_url(bad)
 
 

@@ -1,4 +1,4 @@
-"""The hardware probe: USB ids from a faked sysfs tree, endpoint overrides, and the auto choice.
+"""The hardware probe: USB ids from a faked sysfs tree, the site and its overrides, and the auto choice.
 
 Network probes here only reach 127.0.0.1: a UDP socket that never answers stands in for the
 autopilot and for Motive.
@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from companion.config import load_vehicle
+from companion.config import SITE_ENV, SiteConfig, load_site, load_vehicle
 from companion.errors import ConfigError, HardwareMixError
 from drivers import probe
-from drivers.probe import DeviceReport, choose_backend, find_jrk, find_u2d2, hardware_endpoints, probe_all, usb_devices
+from drivers.probe import DeviceReport, choose_backend, find_jrk, find_u2d2, probe_all, usb_devices
 
 pytestmark = pytest.mark.timeout(20)
 
@@ -54,9 +54,10 @@ def silent_udp_port():
         yield sock.getsockname()[1]
 
 
-def nothing_attached(port: int, tmp_path: Path) -> dict[str, str]:
-    return {"mavlink": f"udpout://127.0.0.1:{port}", "natnet": f"127.0.0.1:{port}",
-            "dynamixel": str(tmp_path / "no-u2d2"), "jrk": str(tmp_path / "no-jrk")}
+def nothing_attached(port: int, tmp_path: Path) -> SiteConfig:
+    return SiteConfig(**{
+        "mavlink": f"udpout://127.0.0.1:{port}", "natnet": f"127.0.0.1:{port}",
+        "dynamixel": str(tmp_path / "no-u2d2"), "jrk": str(tmp_path / "no-jrk")})
 
 
 def test_usb_ids_identify_the_u2d2_and_the_jrk_model_and_firmware(sysfs):
@@ -68,7 +69,7 @@ def test_usb_ids_identify_the_u2d2_and_the_jrk_model_and_firmware(sysfs):
     assert (u2d2.sysfs_name, u2d2.ttys) == ("1-1.2", ("ttyUSB0",))
     assert (jrk.sysfs_name, jrk.ttys) == ("1-1.3", ("ttyACM0",))
 
-    report = probe.probe_jrk(CFG.hardware, jrk, detailed=False)
+    report = probe.probe_jrk(CFG.hardware, SiteConfig().jrk, jrk, detailed=False)
     assert report.found  # plugged in, even though /dev/aerograsp-jrk is missing here
     assert report.details["model"] == "21v3" and report.details["firmware"] == "1.05"
     assert report.details["usb"] == "1ffb:00c5"
@@ -92,17 +93,66 @@ def test_a_ft232_of_another_product_is_not_a_u2d2(tmp_path):
     assert usb_devices(tmp_path / "absent") == []  # no sysfs at all (not Linux, a container)
 
 
-def test_natnet_override_parses_host_and_ports_and_rejects_bad_ones():
-    hw, natnet = hardware_endpoints(CFG.hardware, {"natnet": "10.0.0.5:1600:1601", "jrk": "/dev/ttyACM3"})
-    assert natnet == {"host": "10.0.0.5", "command_port": 1600, "data_port": 1601}
-    assert hw.natnet_host == "10.0.0.5" and hw.jrk == "/dev/ttyACM3" and hw.dynamixel == CFG.hardware.dynamixel
-    _, natnet = hardware_endpoints(CFG.hardware, {})
-    assert natnet == {"host": CFG.hardware.natnet_host, "command_port": 1510, "data_port": None}
-    for bad in ("10.0.0.5:port", "10.0.0.5:0", ":1510", "a:1:2:3"):
+@pytest.fixture
+def no_site_file(monkeypatch, tmp_path):
+    """No site file in force, whatever the test host has in /etc."""
+    monkeypatch.setattr("companion.config.DEFAULT_SITE_PATH", tmp_path / "absent-site.toml")
+    monkeypatch.delenv(SITE_ENV, raising=False)
+
+
+def test_the_shipped_defaults_name_no_network_host(no_site_file):
+    site = load_site()
+    assert not site.natnet_configured and site.natnet == ""
+    assert site.mavlink.startswith("serial://")  # the local UART
+    assert site.dynamixel.startswith("/dev/") and site.jrk.startswith("/dev/")
+
+
+def test_the_site_file_comes_from_the_environment_and_the_flags_override_it(no_site_file, tmp_path, monkeypatch):
+    site_file = tmp_path / "site.toml"
+    site_file.write_text('natnet = "motive.lab:1600"\njrk = "/dev/ttyACM7"\n', encoding="utf-8")
+    monkeypatch.setenv(SITE_ENV, str(site_file))
+    site = load_site()
+    assert site.natnet_server() == ("motive.lab", 1600, None) and site.jrk == "/dev/ttyACM7"
+    site = load_site(None, {"natnet": "motive.lab:1600:1601", "jrk": "/dev/ttyACM3", "mavlink": None})
+    assert site.natnet_server() == ("motive.lab", 1600, 1601)
+    assert site.jrk == "/dev/ttyACM3" and site.dynamixel == SiteConfig().dynamixel
+
+
+def test_bad_endpoints_are_refused_naming_the_flag_or_the_site_field(no_site_file, tmp_path):
+    for bad in ("motive.lab:port", "motive.lab:0", ":1510", "a:1:2:3"):
         with pytest.raises(ConfigError, match="--natnet"):
-            hardware_endpoints(CFG.hardware, {"natnet": bad})
+            load_site(None, {"natnet": bad})
+    with pytest.raises(ConfigError, match="--mavlink"):
+        load_site(None, {"mavlink": "udp://127.0.0.1:14540"})
     with pytest.raises(ConfigError, match="unknown"):
-        hardware_endpoints(CFG.hardware, {"encoder": "/dev/input/event0"})
+        load_site(None, {"encoder": "/dev/input/event0"})
+    site_file = tmp_path / "site.toml"
+    site_file.write_text('natnet = "motive.lab:99999"\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"site file .*site.toml: natnet = 'motive.lab:99999'"):
+        load_site(site_file)
+    site_file.write_text('natnet_host = "motive.lab"\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match="natnet_host: unknown key"):
+        load_site(site_file)
+
+
+def test_a_vehicle_file_naming_an_endpoint_is_sent_to_the_site_file(tmp_path):
+    vehicle = tmp_path / "vehicle.toml"
+    vehicle.write_text('[hardware]\nnatnet_host = "motive.lab"\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"hardware.natnet_host: .*site file.*natnet = "):
+        load_vehicle(vehicle)
+
+
+def test_an_unconfigured_natnet_is_reported_with_its_fix_and_never_contacted(sysfs, tmp_path, no_site_file, monkeypatch):
+    def no_client(*args, **kwargs):
+        raise AssertionError("the NatNet client was built although no server is configured")
+
+    monkeypatch.setattr("drivers.natnet.NatNetClient.__init__", no_client)
+    reports = probe_all(CFG, load_site(None, {"dynamixel": str(tmp_path / "x"), "jrk": str(tmp_path / "y")}),
+                        sysfs_root=sysfs, timeout_s=0.3)
+    natnet = reports["natnet"]
+    assert not natnet.found and natnet.where == "not configured"
+    assert any("site file" in p.fix and "--natnet" in p.fix for p in natnet.problems)
+    assert choose_backend(reports) == "sim"
 
 
 def test_nothing_attached_chooses_the_simulator(sysfs, tmp_path):
@@ -129,7 +179,7 @@ def test_mixed_hardware_names_what_was_and_was_not_found(sysfs, tmp_path):
     message = str(err.value)
     found, _, missing = message.partition("not found")
     assert "dynamixel" in found and "jrk" in found and "autopilot" not in found and "natnet" not in found
-    assert "autopilot" in missing and "natnet" in missing and endpoints["mavlink"] in missing
+    assert "autopilot" in missing and "natnet" in missing and endpoints.mavlink in missing
     assert "doctor" in message
     assert err.value.exit_code == 5
 
