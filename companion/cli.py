@@ -27,7 +27,7 @@ JSON_HELP = "also write the result as JSON to this file (- for standard output; 
 EXIT_CODES = {0: "success", 1: "refused or failed (the daemon said no; an unexpected device answer)",
               2: "bad input: an argument, a config, a site or a mission file", 3: "a device problem, or doctor found problems",
               4: "preflight refused arming", 5: "hardware partly attached", 6: "the mission did not complete",
-              7: "no daemon on the control socket", 130: "interrupted"}
+              7: "no daemon on the control socket", 8: "report: not a readable flight log", 130: "interrupted"}
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:

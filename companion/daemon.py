@@ -488,32 +488,93 @@ def _fmt(v: Any) -> str:
     return "-" if v is None else str(v)
 
 
+SERVICE_USER = "aerograsp"
+SERVICE_GROUPS = ("dialout", "input")  # the serial adapters and UART; the encoder and band-switch input devices
+SITE_TEMPLATE = "site.toml"
 SERVICE_FILES = (("aerograsp.service", "etc/systemd/system"), ("99-aerograsp.rules", "etc/udev/rules.d"))
-SERVICE_COMMANDS = ("getent passwd aerograsp || useradd --system --home-dir /var/lib/aerograsp --shell /usr/sbin/nologin "
-                    "--groups dialout aerograsp", "udevadm control --reload-rules", "udevadm trigger",
-                    "systemctl daemon-reload", "systemctl enable aerograsp.service")
+COMMAND_LINK = Path("usr/local/bin/aerograsp")  # so that `sudo -u aerograsp aerograsp status` finds the venv's command
+SERVICE_COMMANDS = (
+    f"getent passwd {SERVICE_USER} >/dev/null && usermod -aG {','.join(SERVICE_GROUPS)} {SERVICE_USER} || "
+    f"useradd --system --home-dir /var/lib/{SERVICE_USER} --shell /usr/sbin/nologin --groups {','.join(SERVICE_GROUPS)} "
+    f"{SERVICE_USER}",
+    "udevadm control --reload-rules", "udevadm trigger", "systemctl daemon-reload", "systemctl enable aerograsp.service")
 
 
-def install_service(root: Path = Path("/"), *, dry_run: bool = False, source_dir: Path | None = None) -> int:
-    """Copy the unit and the udev rules below ``root``; then (root = /) create the user and reload."""
+def service_source_dir() -> Path:
+    """The unit, the udev rules and the site template: a source checkout's systemd/, else the
+    copies a wheel installs under <prefix>/share/aerograsp/systemd."""
+    import sys
+
+    checkout = Path(__file__).resolve().parent.parent / "systemd"
+    return checkout if checkout.is_dir() else Path(sys.prefix) / "share" / "aerograsp" / "systemd"
+
+
+def installed_command() -> Path:
+    """The ``aerograsp`` command of this installation (the venv's, beside its Python)."""
+    import shutil
+    import sys
+
+    beside = Path(sys.executable).with_name("aerograsp")
+    found = beside if beside.is_file() else Path(shutil.which("aerograsp") or "")
+    if not found.is_file():
+        raise DeviceError("install-service: no `aerograsp` command beside this Python; install the package first")
+    return found.absolute()
+
+
+def render_unit(text: str, command: Path) -> str:
+    """The unit with ExecStart pointing at ``command``, wherever this installation lives."""
+    lines = [f"ExecStart={command} serve --backend hardware" if line.startswith("ExecStart=") else line
+             for line in text.splitlines()]
+    return "\n".join(lines) + "\n"
+
+
+def install_service(root: Path = Path("/"), *, dry_run: bool = False, source_dir: Path | None = None,
+                    command: Path | None = None) -> int:
+    """Install below ``root``: the unit (ExecStart = this installation's command), the udev rules,
+    the site template as /etc/aerograsp/site.toml unless one exists, and a link to the command in
+    /usr/local/bin; then (root = /) create or extend the service user and reload udev and systemd."""
     import shutil
     import subprocess
 
-    source_dir = source_dir or Path(__file__).resolve().parent.parent / "systemd"
-    for name, target in SERVICE_FILES:
-        src, dst = source_dir / name, Path(root) / target / name
+    source_dir = source_dir or service_source_dir()
+    command = command or installed_command()
+    root = Path(root)
+    verb = "would install" if dry_run else "install"
+    for name, target in SERVICE_FILES + ((SITE_TEMPLATE, "etc/aerograsp"),):
+        src = source_dir / name
         if not src.is_file():
-            raise DeviceError(f"install-service: {src} missing (install from a source checkout)")
-        print(f"{'would install' if dry_run else 'install'} {src} -> {dst}")
+            raise DeviceError(f"install-service: {src} missing (reinstall the package, or run from a source checkout)")
+    link = root / COMMAND_LINK
+    if link.exists() and not link.is_symlink():
+        raise DeviceError(f"install-service: {link} exists and is not a link; remove it or install by hand")
+    for name, target in SERVICE_FILES:
+        src, dst = source_dir / name, root / target / name
+        print(f"{verb} {src} -> {dst}")
         if not dry_run:
             dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, dst)
+            text = src.read_text(encoding="utf-8")
+            dst.write_text(render_unit(text, command) if name.endswith(".service") else text, encoding="utf-8")
             dst.chmod(0o644)
-    live = Path(root).resolve() == Path("/")
-    for command in SERVICE_COMMANDS:
+    site = root / "etc" / "aerograsp" / SITE_TEMPLATE
+    if site.exists():
+        print(f"keep {site} (the lab's site file is never overwritten)")
+    else:
+        print(f"{verb} {source_dir / SITE_TEMPLATE} -> {site} (edit it: where the Motive PC and the devices are)")
+        if not dry_run:
+            site.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(source_dir / SITE_TEMPLATE, site)
+            site.chmod(0o644)
+    print(f"{'would link' if dry_run else 'link'} {link} -> {command}")
+    if not dry_run:
+        link.parent.mkdir(parents=True, exist_ok=True)
+        if link.is_symlink():
+            link.unlink()
+        link.symlink_to(command)
+    live = root.resolve() == Path("/")
+    for shell_command in SERVICE_COMMANDS:
         if dry_run or not live:
-            print(f"{'would run' if dry_run else 'skipped (not the live root)'}: {command}")
+            print(f"{'would run' if dry_run else 'skipped (not the live root)'}: {shell_command}")
         else:
-            print(f"run: {command}")
-            subprocess.run(["sh", "-c", command], check=True)
+            print(f"run: {shell_command}")
+            subprocess.run(["sh", "-c", shell_command], check=True)
     return 0

@@ -1,0 +1,60 @@
+"""install-service below a scratch root: the unit runs this installation's command, the service
+user gets every group the udev rules ask for, the lab's site file is created once and never
+overwritten, and the command is on PATH for `sudo -u aerograsp aerograsp status`."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from companion.config import load_site
+from companion.daemon import SERVICE_COMMANDS, SERVICE_GROUPS, install_service, service_source_dir
+from companion.errors import DeviceError
+
+
+@pytest.fixture
+def command(tmp_path) -> Path:
+    entry = tmp_path / "venv" / "bin" / "aerograsp"
+    entry.parent.mkdir(parents=True)
+    entry.write_text("#!/bin/sh\n")
+    return entry
+
+
+def test_the_unit_the_rules_the_site_template_and_the_command_link(tmp_path, command, capsys):
+    root = tmp_path / "root"
+    assert install_service(root, command=command) == 0
+    unit = (root / "etc/systemd/system/aerograsp.service").read_text()
+    assert re.search(rf"^ExecStart={re.escape(str(command))} serve --backend hardware$", unit, re.M)
+    assert re.search(r"^SupplementaryGroups=dialout input$", unit, re.M)
+    assert (root / "etc/udev/rules.d/99-aerograsp.rules").is_file()
+    assert (root / "usr/local/bin/aerograsp").resolve() == command.resolve()
+    site = root / "etc/aerograsp/site.toml"
+    assert not load_site(site).natnet_configured  # the template names no host: nothing is contacted
+    assert "skipped (not the live root)" in capsys.readouterr().out  # no useradd below a scratch root
+
+    site.write_text('natnet = "motive.lab"\n')
+    assert install_service(root, command=command) == 0  # a second install: new link, same site file
+    assert load_site(site).natnet == "motive.lab"
+    assert "keep " in capsys.readouterr().out
+
+
+def test_the_service_user_gets_the_groups_the_rules_ask_for():
+    rules = (service_source_dir() / "99-aerograsp.rules").read_text()
+    asked = set(re.findall(r'GROUP="(\w+)"', rules)) | ({"input"} if '"input" group' in rules else set())
+    assert asked <= set(SERVICE_GROUPS)
+    user_command = SERVICE_COMMANDS[0]
+    assert "usermod -aG dialout,input aerograsp" in user_command and "--groups dialout,input" in user_command
+
+
+def test_dry_run_changes_nothing_and_a_foreign_file_in_the_way_is_refused(tmp_path, command, capsys):
+    root = tmp_path / "root"
+    assert install_service(root, dry_run=True, command=command) == 0
+    assert not root.exists()
+    assert "would link" in capsys.readouterr().out
+    (root / "usr/local/bin").mkdir(parents=True)
+    (root / "usr/local/bin/aerograsp").write_text("someone else's")
+    with pytest.raises(DeviceError, match="exists and is not a link"):
+        install_service(root, command=command)
+    assert not (root / "etc").exists()  # refused before anything was written
