@@ -49,6 +49,12 @@ class HardwareMixError(AerograspError):
     exit_code = 5
 
 
+class LogError(AerograspError):
+    """A path given as a flight log is missing, unreadable, not a flight log, or holds no flight."""
+
+    exit_code = 8
+
+
 def field_error(field: str, value: object, limit: str) -> ConfigError:
     """The one message shape for a bad value: ``field = value: limit``."""
     return ConfigError(f"{field} = {value!r}: {limit}")

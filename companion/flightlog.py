@@ -16,7 +16,9 @@ killed with the default 1 MiB chunks and no flush leaves an empty file. This wri
 chunks and ``flush()``es at least every ``flush_interval_s`` of wall time and on every event, and
 fsyncs on events and every ``fsync_interval_s``; a killed process loses at most the last interval.
 A file whose writer never closed has no footer: :func:`read_log` streams it and stops cleanly at
-the truncated tail, returning every message up to the last flush (``FlightRecord.truncated``).
+the truncated tail, returning every message up to the last flush (``FlightRecord.truncated``); a
+damaged record stops it the same way. ``FlightRecord.truncation`` says which, and at which byte.
+A path that is no MCAP file at all (missing, empty, another format) raises :class:`LogError`.
 
 JSON never carries NaN or ±inf literals: non-finite numbers are written as null and read back as
 NaN (``json.dumps(allow_nan=False)`` guards it).
@@ -42,7 +44,7 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from .errors import AerograspError, field_error
+from .errors import AerograspError, LogError, field_error
 from .types import Event, Reference, StateEstimate
 
 LIBRARY = "aerograsp"
@@ -50,6 +52,7 @@ RUN_METADATA = "run"
 EVENTS_CHANNEL = "events"
 TICK_CHANNELS = ("estimate", "truth", "reference", "command", "diagnostics", "setpoint", "joint_command", "gripper")
 CHUNK_SIZE_BYTES = 32 * 1024  # ASM: small chunks bound the loss by size as well as by time
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 # --- NaN-safe JSON ---------------------------------------------------------------------------------
@@ -282,8 +285,9 @@ class FlightRecord:
     channels: dict[str, dict[str, np.ndarray]]
     events: list[Event]
     metadata: dict[str, dict[str, Any]]
-    truncated: bool  # no footer: the writer did not close (only data up to its last flush is here)
+    truncated: bool  # no footer reached: cut short (the writer did not close) or damaged; only data before that is here
     messages_read: int = 0
+    truncation: str | None = None  # why and where the reading stopped short of the footer
 
     def __getitem__(self, channel: str) -> dict[str, np.ndarray]:
         return self.channels[channel]
@@ -319,24 +323,52 @@ def _stack(values: list[Any]) -> np.ndarray:
     return out
 
 
+def _open_mcap(path: Path):
+    """The file opened for reading, or one LogError saying why it cannot be a flight log."""
+    try:
+        f = open(path, "rb")
+    except FileNotFoundError:
+        raise LogError(f"{path}: no such file or directory") from None
+    except IsADirectoryError:
+        raise LogError(f"{path}: is a directory, not a flight log") from None
+    except OSError as exc:
+        raise LogError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    head = f.read(len(MCAP_MAGIC))
+    f.seek(0)
+    if head != MCAP_MAGIC:
+        f.close()
+        what = "an empty file" if not head else "not an MCAP file (it does not start with the MCAP magic bytes)"
+        raise LogError(f"{path}: not a flight log: {what}")
+    return f
+
+
 def read_log(path: str | Path) -> FlightRecord:
-    """Read a flight log, complete or cut short by a crash."""
+    """Read a flight log, complete, cut short by a crash or damaged (every message before the
+    damage); LogError when ``path`` is not an MCAP file."""
     path = Path(path)
     topics: dict[int, str] = {}
     raw_messages: list[tuple[int, bytes]] = []
     raw_metadata: list[Metadata] = []
-    with open(path, "rb") as f:
+    truncation = None
+    with _open_mcap(path) as f:
+        size = os.fstat(f.fileno()).st_size
+        read_cleanly = 0  # bytes up to the end of the last record read whole
         try:
             for record in StreamReader(f, validate_crcs=True).records:
+                read_cleanly = f.tell()
                 if isinstance(record, Channel):
                     topics[record.id] = record.topic.lstrip("/")
                 elif isinstance(record, Message):
                     raw_messages.append((record.channel_id, record.data))
                 elif isinstance(record, Metadata):
                     raw_metadata.append(record)
-            truncated = False
-        except (McapError, struct.error, ValueError, zstandard.ZstdError):
-            truncated = True  # the tail after the last complete chunk is lost, as designed
+        except (McapError, struct.error, ValueError, zstandard.ZstdError) as exc:
+            # the tail after the last complete chunk is lost, as designed; so is all after a damaged record
+            if f.tell() >= size:
+                truncation = f"cut short: no footer, whole records up to byte {read_cleanly:,} of {size:,} (the writer never closed it)"
+            else:
+                truncation = (f"damaged at byte {read_cleanly:,} of {size:,} ({exc or type(exc).__name__}): "
+                              f"the remaining {size - read_cleanly:,} bytes are not read")
     metadata: dict[str, dict[str, Any]] = {}
     for record in raw_metadata:
         metadata.setdefault(record.name, {}).update({k: loads_json_strict(v) for k, v in record.metadata.items()})
@@ -352,5 +384,5 @@ def read_log(path: str | Path) -> FlightRecord:
     for name, messages in rows.items():
         keys = list(dict.fromkeys(k for m in messages for k in m))
         channels[name] = {k: _stack([m.get(k) for m in messages]) for k in keys}
-    return FlightRecord(path=path, channels=channels, events=events, metadata=metadata,
-                        truncated=truncated, messages_read=len(raw_messages))
+    return FlightRecord(path=path, channels=channels, events=events, metadata=metadata, truncated=truncation is not None,
+                        messages_read=len(raw_messages), truncation=truncation)

@@ -8,10 +8,14 @@
   as data, with Table I's printed % reductions. The paper truncates those to one decimal rather
   than rounding them (:data:`PAPER_REDUCTION_NOTE`).
 * :func:`comparison_table` — RMS per controller and the % reduction of ``adaptive`` against
-  ``asmc`` beside the paper's.
+  ``asmc`` beside the paper's. A row with a caveat (a partial log, a flight that did not hold the
+  object) is marked ``*`` with a note below the table, and no reduction is computed against it:
+  tracking errors of a loaded and an unloaded flight, or of a whole and a partial one, do not compare.
+* :func:`controller_comparison` — the ``compare`` command's table and JSON from each flight's summary.
 * :func:`error_figure` — error vs time, one subplot per DOF, every run overlaid, the grasp instant
   of each run marked (the paper's Figs. 6–11).
-* :func:`report_from_logs` — all of it from MCAP logs: a text table, a JSON summary and PNGs.
+* :func:`report_from_logs` — all of it from MCAP logs: a text table, a JSON summary and PNGs, and
+  what each log covers (where it ends, which mission steps and events it reaches).
 
 A run's label and paper table come from the log's ``run`` metadata: ``controller`` (``adaptive``,
 ``asmc``, ``pid``), ``mission`` and optionally ``label``. The grasp instant is the first
@@ -30,7 +34,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .flightlog import FlightRecord, dumps_json_safe, read_log
+from .errors import LogError
+from .flightlog import FlightRecord, dumps_json_safe, read_log, to_json_safe
 from .frames import wrap_angle
 
 DOF_KEYS = ("x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg", "alpha1_deg", "alpha2_deg")
@@ -51,6 +56,11 @@ PAPER_TABLE_II = {
 PAPER_REDUCTION_NOTE = ("The paper's % reductions are truncated to one decimal, not rounded: from its own RMS values "
                         "y computes to 28.57 (printed 28.5), yaw to 31.69 (31.6) and alpha1 to 49.36 (49.3).")
 PAPER_TABLES = {"pick-and-place": PAPER_TABLE_I, "swoop-grasp": PAPER_TABLE_II}
+# Table II reports the proposed law alone (no ASMC row), so the paper has no reduction for scenario 2.
+PAPER_REDUCTIONS = {"pick-and-place": PAPER_TABLE_I_PRINTED_REDUCTION_PCT}
+NO_PAPER_REDUCTION = "none: the paper prints no reduction for this mission"
+NOT_HELD = "not a comparison: flight did not hold the object"
+RUN_LOG_NAME = "flight.mcap"
 
 FIGURE_SIZE_IN = (8.0, 6.0)
 FIGURE_DPI = 100  # 800 × 600 px
@@ -106,25 +116,98 @@ def _rms_decimals(key: str) -> int:
     return 3 if key.endswith("_m") else 2
 
 
+def paper_rows(mission_id: str) -> dict[str, dict[str, float]]:
+    """The paper's RMS rows for a mission id: Table I for ``pick-and-place``, the case's row of
+    Table II for ``swoop-grasp:caseN`` (every case without one); none for any other mission."""
+    name, _, variant = mission_id.partition(":")
+    table = PAPER_TABLES.get(name, {})
+    if variant:
+        return {variant: table[variant]} if variant in table else {}
+    return dict(table)
+
+
+def paper_reduction(mission_id: str) -> dict[str, float] | None:
+    """The paper's printed % reduction for a mission id; None where the paper prints none."""
+    return PAPER_REDUCTIONS.get(mission_id.partition(":")[0])
+
+
+def comparable_reduction(rows: Mapping[str, Mapping[str, float]], caveats: Mapping[str, str],
+                         baseline: str = "asmc", proposed: str = "adaptive") -> dict[str, float]:
+    """The % reduction of ``proposed`` against ``baseline``; empty unless both rows are present and
+    neither has a caveat."""
+    if baseline in rows and proposed in rows and not {baseline, proposed} & caveats.keys():
+        return percent_reduction(rows[baseline], rows[proposed])
+    return {}
+
+
 def comparison_table(rows: Mapping[str, Mapping[str, float]], *, paper_rows: Mapping[str, Mapping[str, float]] | None = None,
                      baseline: str = "asmc", proposed: str = "adaptive",
-                     paper_reduction: Mapping[str, float] = PAPER_TABLE_I_PRINTED_REDUCTION_PCT) -> str:
+                     paper_reduction: Mapping[str, float] | None = None, caveats: Mapping[str, str] | None = None) -> str:
     """RMS per DOF of each run; the % reduction of ``proposed`` against ``baseline`` (when both are
-    present) beside the paper's printed one; the paper's own rows when ``paper_rows`` is given."""
-    label_width = max([len("% reduction, paper (printed)")] + [len(k) + 8 for k in rows])
+    present) beside the paper's printed one (``paper_reduction``, None where the paper prints none);
+    the paper's own rows when ``paper_rows`` is given. ``caveats`` maps a row's label to why it is
+    not like for like: the row is marked ``*``, the reason printed below the table, and no reduction
+    is computed against it."""
+    caveats = {label: why for label, why in (caveats or {}).items() if label in rows}
+    names = {label: f"{label} *" if label in caveats else label for label in rows}
+    label_width = max([len("% reduction, paper (printed)")] + [len(n) + 8 for n in names.values()])
     head = " " * label_width + "".join(f"{k:>12}" for k in DOF_KEYS)
-    lines = ["RMS tracking error over the tracked window (end of take-off to start of landing)", head]
+    title = "RMS tracking error over the tracked window (end of take-off to start of landing)"
+    if caveats:
+        title += ": rows marked * are not like for like, see below"
+    lines = [title, head]
     for label, rms in rows.items():
-        lines.append(f"{label:<{label_width}}" + "".join(f"{_fmt(rms[k], _rms_decimals(k)):>12}" for k in DOF_KEYS))
+        lines.append(f"{names[label]:<{label_width}}" + "".join(f"{_fmt(rms[k], _rms_decimals(k)):>12}" for k in DOF_KEYS))
     if baseline in rows and proposed in rows:
-        ours = percent_reduction(rows[baseline], rows[proposed])
-        lines.append(f"{'% reduction, ' + proposed + ' vs ' + baseline:<{label_width}}" + "".join(f"{_fmt(ours[k], 2):>12}" for k in DOF_KEYS))
-        lines.append(f"{'% reduction, paper (printed)':<{label_width}}" + "".join(f"{paper_reduction[k]:>12.1f}" for k in DOF_KEYS))
-        lines.append(PAPER_REDUCTION_NOTE)
+        ours_label = f"% reduction, {proposed} vs {baseline}"
+        ours = comparable_reduction(rows, caveats, baseline, proposed)
+        if ours:
+            lines.append(f"{ours_label:<{label_width}}" + "".join(f"{_fmt(ours[k], 2):>12}" for k in DOF_KEYS))
+        else:
+            marked = " and ".join(label for label in (proposed, baseline) if label in caveats)
+            lines.append(f"{ours_label:<{label_width}}  not computed: {marked} marked *")
+        if paper_reduction is None:
+            lines.append(f"{'% reduction, paper':<{label_width}}  {NO_PAPER_REDUCTION}")
+        else:
+            lines.append(f"{'% reduction, paper (printed)':<{label_width}}" + "".join(f"{paper_reduction[k]:>12.1f}" for k in DOF_KEYS))
+            lines.append(PAPER_REDUCTION_NOTE)
     if paper_rows:
         for label, rms in paper_rows.items():
             lines.append(f"{'paper ' + label:<{label_width}}" + "".join(f"{_fmt(rms[k], _rms_decimals(k)):>12}" for k in DOF_KEYS))
+    lines += [f"* {label}: {why}" for label, why in caveats.items()]
     return "\n".join(lines) + "\n"
+
+
+# --- the compare command ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Comparison:
+    table: str
+    caveats: dict[str, str]  # controller -> why its row is not a comparison
+    summary: dict  # what ``compare --json`` writes (the figures are the caller's)
+
+
+def flight_caveat(summary: Mapping, grasp_expected: bool) -> str | None:
+    """Why one flight's RMS does not compare with a whole flight of its mission, or None."""
+    if summary["outcome"] != "completed":
+        return f"not a comparison: the flight did not complete ({summary['outcome']})"
+    if grasp_expected and not summary["grasp"]["held"]:
+        return NOT_HELD
+    return None
+
+
+def controller_comparison(mission_id: str, flights: Mapping[str, Mapping], *, grasp_expected: bool) -> Comparison:
+    """The table and JSON of one mission flown by each controller, from each flight's summary (as
+    ``runner.fly`` returns it). ``grasp_expected``: the mission waits for a grasp, so a flight that
+    never held the object flew a different load and is not a comparison."""
+    caveats = {c: why for c, s in flights.items() if (why := flight_caveat(s, grasp_expected)) is not None}
+    rms = {c: s["rms"] for c, s in flights.items()}
+    table = comparison_table(rms, paper_rows=paper_rows(mission_id), paper_reduction=paper_reduction(mission_id),
+                             caveats=caveats)
+    rows = {c: {"rms": s["rms"], "outcome": s["outcome"], "caveat": caveats.get(c),
+                "grasp": {"triggered": s["grasp"]["triggered"], "held": s["grasp"]["held"]}} for c, s in flights.items()}
+    summary = {"mission": mission_id, "rows": rows, "reduction_pct": comparable_reduction(rms, caveats)}
+    return Comparison(table=table, caveats=caveats, summary=summary)
 
 
 # --- runs from logs --------------------------------------------------------------------------------
@@ -212,12 +295,88 @@ def save_png(fig: Figure, path: str | Path) -> Path:
     return path
 
 
+# --- what a log covers ----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LogCoverage:
+    """How much of its flight a log holds."""
+
+    truncation: str | None  # why the reading stopped short of the footer; None for a whole log
+    span_s: tuple[float, float]  # first and last tick
+    steps: tuple[tuple[int | None, str, float], ...]  # (index, name, first tick) of each mission step reached
+    events: tuple[tuple[str, float], ...]  # (kind, t_s), in order
+
+    @property
+    def landing_reached(self) -> bool:
+        return any(kind == "land_started" for kind, _ in self.events)
+
+
+def _step_index(value) -> int | None:
+    if isinstance(value, (int, np.integer)) or (isinstance(value, (float, np.floating)) and math.isfinite(value)):
+        return int(value)
+    return None  # a tick without a sequencer (a takeover)
+
+
+def log_coverage(record: FlightRecord) -> LogCoverage:
+    ref = record["reference"]
+    t_s = ref["t_s"]
+    indices = ref.get("step_index", np.full(t_s.shape, None, dtype=object))
+    names = ref.get("step", np.full(t_s.shape, "", dtype=object))
+    first_tick: dict[tuple[int | None, str], float] = {}
+    for index, name, t in zip(indices, names, t_s):
+        first_tick.setdefault((_step_index(index), str(name)), float(t))
+    return LogCoverage(truncation=record.truncation, span_s=(float(t_s[0]), float(t_s[-1])),
+                       steps=tuple((index, name, t) for (index, name), t in first_tick.items()),
+                       events=tuple((e.kind, e.t_s) for e in record.events))
+
+
+def _step_text(step: tuple[int | None, str, float]) -> str:
+    index, name, _ = step
+    return f'step {index} "{name}"' if index is not None else f'"{name}"'
+
+
+def _window_text(window: tuple[float, float] | None) -> str:
+    return f"{window[0]:.2f}–{window[1]:.2f} s" if window is not None else "no tick"
+
+
+def coverage_caveat(coverage: LogCoverage, window: tuple[float, float] | None) -> str | None:
+    """Why a run's RMS from this log does not stand for its whole flight, or None."""
+    end_s, last = coverage.span_s[1], _step_text(coverage.steps[-1])
+    if not coverage.landing_reached:
+        # the tracked window runs to the start of landing: without it, the window ends with the log
+        if coverage.truncation is not None:
+            return f"PARTIAL LOG: it ends at {end_s:.2f} s, in {last}, before landing; RMS over {_window_text(window)} only"
+        return f"not a whole flight: it never reached its landing step (the log ends at {end_s:.2f} s, in {last})"
+    timeout = next(((kind, t) for kind, t in coverage.events if kind in ("grasp_timeout", "grasp_timeout_abort")), None)
+    if timeout is not None:
+        return f"{NOT_HELD} ({timeout[0]} at {timeout[1]:.2f} s)"
+    return None
+
+
+def coverage_notice(label: str, path: Path, coverage: LogCoverage) -> str:
+    """What the log of one run covers, for the screen: one line for a whole log, more for a partial one."""
+    start_s, end_s = coverage.span_s
+    last = _step_text(coverage.steps[-1])
+    if coverage.truncation is None:
+        return f"{label}: {path}: whole log, {start_s:.2f}–{end_s:.2f} s, {len(coverage.steps)} mission steps, the last {last}\n"
+    landing = ("after landing started: the tracked window is whole" if coverage.landing_reached
+               else "before landing: the tracked window ends with the log")
+    steps = ", ".join(f"{_step_text(step)} {step[2]:.2f} s" for step in coverage.steps)
+    events = ", ".join(f"{kind} {t:.2f} s" for kind, t in coverage.events) or "none"
+    return (f"{label}: INCOMPLETE LOG {path}: {coverage.truncation}\n"
+            f"  it ends at t = {end_s:.2f} s, in {last}, {landing}\n"
+            f"  steps reached: {steps}\n"
+            f"  events reached: {events}\n")
+
+
 # --- the whole report ------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class Report:
     rms: dict[str, dict[str, float]]
     table: str
+    notice: str  # what each log covers, for the screen
+    summary: dict  # exactly what report.json holds
     figures: tuple[Path, ...]
     table_path: Path
     summary_path: Path
@@ -230,28 +389,76 @@ def _unique_labels(records: Sequence[FlightRecord], labels: Sequence[str] | None
     return [f"{n} ({r.path.stem})" if names.count(n) > 1 else n for n, r in zip(names, records)]
 
 
+def _flight_record(path: str | Path, source: str) -> FlightRecord:
+    """The log at ``path``, or LogError when it holds no tick to report on."""
+    record = read_log(path)
+    for channel in ("reference", source):
+        if channel not in record:
+            why = record.truncation or "not an aerograsp flight log"
+            raise LogError(f"{record.path}: no /{channel} messages, nothing to report ({why})")
+    return record
+
+
+def find_logs(path: str | Path) -> list[Path]:
+    """The flight logs a report of ``path`` covers: the file itself, a run directory's log, or the
+    log of each run directory one level down (the directory ``compare`` writes)."""
+    path = Path(path)
+    if not path.is_dir():
+        return [path]  # read_log says what is wrong with it, if anything
+    if (path / RUN_LOG_NAME).exists():
+        return [path / RUN_LOG_NAME]
+    below = sorted(path.glob(f"*/{RUN_LOG_NAME}"))
+    if not below:
+        raise LogError(f"{path}: no {RUN_LOG_NAME} in this directory or the ones below it; "
+                       f"pass a flight log or a run directory")
+    return below
+
+
 def report_from_logs(paths: Sequence[str | Path], out_dir: str | Path, labels: Sequence[str] | None = None,
-                     source: str = "estimate") -> Report:
-    """Table, JSON summary and figures of one or more runs, from their logs alone."""
+                     source: str = "estimate", caveats: Mapping[str, str] | None = None) -> Report:
+    """Table, JSON summary and figures of one or more runs, from their logs alone. ``caveats`` adds
+    what the caller knows and the logs do not (e.g. the simulator's truth that the object was not
+    held), by label."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    records = [read_log(p) for p in paths]
+    records = [_flight_record(p, source) for p in paths]
     runs = [run_errors(r, label, source) for r, label in zip(records, _unique_labels(records, labels))]
-    mission = str(records[0].run.get("mission", "")).split(":")[0]
-    table = comparison_table({run.label: run.rms for run in runs}, paper_rows=PAPER_TABLES.get(mission))
+    coverages = [log_coverage(r) for r in records]
+    windows = [(float(run.t_s[run.tracked][0]), float(run.t_s[run.tracked][-1])) if run.tracked.any() else None for run in runs]
+    notes = {}
+    for run, coverage, window in zip(runs, coverages, windows):
+        why = "; ".join(w for w in ((caveats or {}).get(run.label), coverage_caveat(coverage, window)) if w)
+        if why:
+            notes[run.label] = why
+    missions = [str(r.run.get("mission", "")) for r in records]
+    mission_names = {m.partition(":")[0] for m in missions}
+    paper = {label: row for m in dict.fromkeys(missions) for label, row in paper_rows(m).items()}
+    rows = {run.label: run.rms for run in runs}
+    table = comparison_table(rows, paper_rows=paper, caveats=notes,
+                             paper_reduction=paper_reduction(missions[0]) if len(mission_names) == 1 else None)
     table_path = out / "rms_table.txt"
     table_path.write_text(table, encoding="utf-8")
     figures = []
     for group in FIGURE_GROUPS:
-        fig = error_figure(runs, group, title=f"{mission or 'run'}: {group} tracking error (dashed: grasp)")
+        fig = error_figure(runs, group, title=f"{missions[0] or 'run'}: {group} tracking error (dashed: grasp)")
         figures.append(save_png(fig, out / f"errors_{group}.png"))
-    summary = {"source": source, "mission": mission, "runs": {
-        run.label: {"log": str(record.path), "truncated": record.truncated, "rms": run.rms, "grasp_t_s": run.grasp_t_s,
-                    "tracked_window_s": [float(run.t_s[run.tracked][0]), float(run.t_s[run.tracked][-1])] if run.tracked.any() else None}
-        for run, record in zip(runs, records)}}
+    summary = to_json_safe({
+        "source": source, "mission": missions[0], "partial": any(r.truncated for r in records),
+        "rows": rows, "reduction_pct": comparable_reduction(rows, notes),
+        "runs": {run.label: {
+            "log": str(record.path), "controller": record.run.get("controller"), "mission": mission,
+            "truncated": record.truncated, "truncation": coverage.truncation, "log_span_s": list(coverage.span_s),
+            "landing_reached": coverage.landing_reached,
+            "steps_reached": [{"index": index, "name": name, "t_s": t} for index, name, t in coverage.steps],
+            "events": [{"kind": kind, "t_s": t} for kind, t in coverage.events],
+            "grasp_t_s": run.grasp_t_s, "tracked_window_s": list(window) if window is not None else None,
+            "caveat": notes.get(run.label)}
+            for run, record, coverage, window, mission in zip(runs, records, coverages, windows, missions)},
+        "table_file": str(table_path), "figures": [str(p) for p in figures]})
     summary_path = out / "report.json"
     summary_path.write_text(dumps_json_safe(summary, indent=2), encoding="utf-8")
-    return Report(rms={run.label: run.rms for run in runs}, table=table, figures=tuple(figures),
+    notice = "".join(coverage_notice(run.label, record.path, coverage) for run, record, coverage in zip(runs, records, coverages))
+    return Report(rms=rows, table=table, notice=notice, summary=summary, figures=tuple(figures),
                   table_path=table_path, summary_path=summary_path)
 
 

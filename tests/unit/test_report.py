@@ -7,15 +7,20 @@ import struct
 import numpy as np
 import pytest
 
+from companion.errors import LogError
 from companion.flightlog import FlightLog
 from companion.report import (
     DOF_KEYS,
+    NOT_HELD,
     PAPER_TABLE_I,
     PAPER_TABLE_I_PRINTED_REDUCTION_PCT,
     PAPER_TABLE_II,
     RunErrors,
     comparison_table,
+    controller_comparison,
     error_figure,
+    find_logs,
+    paper_rows,
     percent_reduction,
     report_from_log,
     report_from_logs,
@@ -73,7 +78,7 @@ def test_the_papers_printed_reductions_are_its_rms_values_truncated_not_rounded(
 
 
 def test_comparison_table_prints_rms_and_our_reduction_beside_the_papers():
-    text = comparison_table(PAPER_TABLE_I)
+    text = comparison_table(PAPER_TABLE_I, paper_reduction=PAPER_TABLE_I_PRINTED_REDUCTION_PCT)
     lines = text.splitlines()
     asmc = next(line for line in lines if line.startswith("asmc"))
     assert asmc.split()[1:] == ["0.160", "0.070", "0.250", "5.89", "5.86", "4.26", "2.35", "2.24"]
@@ -100,24 +105,34 @@ def test_error_figure_is_800_by_600_with_each_grasp_marked(tmp_path):
     assert len(error_figure(runs, "arm").axes) == 2
 
 
-def _write_run(path, controller, x_error_m, grasp_t_s=8.0, rate_hz=100.0, duration_s=20.0):
+def _write_run(path, controller, x_error_m, grasp_t_s=8.0, rate_hz=100.0, duration_s=20.0, events=()):
     """A run whose estimate is its reference plus ``x_error_m`` in the tracked window (2 s … 18 s)
-    and a large error outside it."""
+    and a large error outside it; steps "takeoff" (0), "goto" (1) and "land" (2); each event is
+    written when its instant comes, as the runtime does."""
     meta = {"controller": controller, "mission": "pick-and-place", "seed": 0}
+    pending = sorted([(2.0, "takeoff_done"), (grasp_t_s, "grasped"), (18.0, "land_started"), *events])
     with FlightLog(path, metadata=meta) as log:
         for i in range(int(duration_s * rate_hz)):
             t = i / rate_hz
+            while pending and pending[0][0] <= t:
+                log.write_event(*pending.pop(0))
             ref_chi = np.array([-0.8 * t / duration_s, 0.0, 1.0, 0.0, 0.0, 0.0, 0.7, 1.2])
             tracked = 2.0 <= t < 18.0
+            step_index = 0 if t < 2.0 else 1 if t < 18.0 else 2
             rpy_des = np.array([0.02, -0.01, 0.0])  # the controller's attitude; the mission's roll/pitch is 0
             chi = ref_chi + np.array([x_error_m if tracked else 1.0, 0, 0, 0.02 + math.radians(0.5), -0.01, 0, math.radians(1.5), 0])
             log.write_tick(t, estimate=StateEstimate(t, chi, np.zeros(8)),
-                           reference=Reference(t, ref_chi, np.zeros(8), np.zeros(8), step="goto"),
+                           reference=Reference(t, ref_chi, np.zeros(8), np.zeros(8), step=("takeoff", "goto", "land")[step_index]),
                            control={"rpy_des_rad": rpy_des, "thrust_n": 28.4}, gripper={"band_closed": t >= grasp_t_s},
-                           step_index=1, tracked=tracked)
-        log.write_event(2.0, "takeoff_done")
-        log.write_event(grasp_t_s, "grasped")
-        log.write_event(18.0, "land_started")
+                           step_index=step_index, tracked=tracked)
+
+
+def _cut(path, fraction):
+    """The first ``fraction`` of the file, as a killed writer or a full disk leaves it."""
+    data = path.read_bytes()
+    cut = path.with_name(f"cut-{path.name}")
+    cut.write_bytes(data[:int(len(data) * fraction)])
+    return cut
 
 
 def test_report_from_a_log_alone_gives_table_summary_and_figures(tmp_path):
@@ -131,11 +146,16 @@ def test_report_from_a_log_alone_gives_table_summary_and_figures(tmp_path):
     assert rms["pitch_deg"] == pytest.approx(0.0, abs=1e-12)
     assert rms["z_m"] == 0.0
     summary = json.loads(report.summary_path.read_text())
+    assert summary == report.summary  # report --json returns exactly what report.json holds
+    assert summary["partial"] is False and summary["rows"]["adaptive"]["x_m"] == pytest.approx(0.07)
     run = summary["runs"]["adaptive"]
-    assert run["grasp_t_s"] == 8.0 and run["truncated"] is False
+    assert run["grasp_t_s"] == 8.0 and run["truncated"] is False and run["truncation"] is None and run["caveat"] is None
     assert run["tracked_window_s"] == [2.0, pytest.approx(17.99)]
-    assert run["rms"]["x_m"] == pytest.approx(0.07)
-    assert "paper asmc" in report.table and report.table_path.read_text() == report.table
+    assert run["log_span_s"] == [0.0, pytest.approx(19.99)] and run["landing_reached"] is True
+    assert [(s["index"], s["name"], s["t_s"]) for s in run["steps_reached"]] == [(0, "takeoff", 0.0), (1, "goto", 2.0), (2, "land", 18.0)]
+    assert [e["kind"] for e in run["events"]] == ["takeoff_done", "grasped", "land_started"]
+    assert "paper asmc" in report.table and report.table_path.read_text() == report.table and "*" not in report.table
+    assert report.notice == f"adaptive: {log_path}: whole log, 0.00–19.99 s, 3 mission steps, the last step 2 \"land\"\n"
     assert [p.name for p in report.figures] == ["errors_position.png", "errors_attitude.png", "errors_arm.png"]
     assert all(_png_size(p) == (800, 600) for p in report.figures)
 
@@ -146,3 +166,123 @@ def test_report_of_two_controllers_prints_the_reduction(tmp_path):
     report = report_from_logs([tmp_path / "a.mcap", tmp_path / "b.mcap"], tmp_path / "out")
     line = next(line for line in report.table.splitlines() if line.startswith("% reduction, adaptive vs asmc"))
     assert line.split()[-8] == "56.25"
+    assert report.summary["reduction_pct"]["x_m"] == pytest.approx(56.25)
+
+
+def test_a_log_cut_short_is_marked_partial_with_where_it_ends_and_the_steps_it_reaches(tmp_path):
+    whole = tmp_path / "adaptive.mcap"
+    _write_run(whole, "adaptive", 0.07, duration_s=40.0)  # tracked 2 … 18 s, landing from 18 s
+    report = report_from_log(_cut(whole, 0.3), tmp_path / "out")
+    run = report.summary["runs"]["adaptive"]
+    end_s = run["log_span_s"][1]
+    assert 2.0 < end_s < 18.0  # the cut falls inside the tracked window, before landing
+    assert report.summary["partial"] is True and run["truncated"] is True and run["landing_reached"] is False
+    assert run["truncation"].startswith("cut short: no footer")
+    assert run["tracked_window_s"] == [2.0, end_s]
+    assert [s["name"] for s in run["steps_reached"]] == ["takeoff", "goto"]
+    rows = report.table.splitlines()
+    assert any(line.startswith("adaptive *") for line in rows)
+    assert f"* adaptive: PARTIAL LOG: it ends at {end_s:.2f} s, in step 1 \"goto\", before landing; RMS over 2.00–{end_s:.2f} s only" in rows
+    notice = report.notice.splitlines()
+    assert notice[0].startswith(f"adaptive: INCOMPLETE LOG {tmp_path / 'cut-adaptive.mcap'}: cut short")
+    assert notice[1] == f"  it ends at t = {end_s:.2f} s, in step 1 \"goto\", before landing: the tracked window ends with the log"
+    assert notice[2] == '  steps reached: step 0 "takeoff" 0.00 s, step 1 "goto" 2.00 s'
+    assert notice[3].startswith("  events reached: takeoff_done 2.00 s")
+    assert json.loads(report.summary_path.read_text()) == report.summary
+
+
+def test_a_log_damaged_in_the_middle_stops_at_the_damage_and_says_so(tmp_path):
+    whole = tmp_path / "adaptive.mcap"
+    _write_run(whole, "adaptive", 0.07, duration_s=40.0)
+    data = bytearray(whole.read_bytes())
+    middle = len(data) // 3
+    data[middle:middle + 4096] = bytes(4096)
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    run = report_from_log(damaged, tmp_path / "out").summary["runs"]["adaptive"]
+    assert run["truncation"].startswith("damaged at byte") and f"of {len(data):,}" in run["truncation"]
+    assert run["log_span_s"][1] < 18.0 and run["caveat"].startswith("PARTIAL LOG")
+
+
+def test_a_partial_row_gets_no_reduction_against_a_whole_one(tmp_path):
+    _write_run(tmp_path / "asmc.mcap", "asmc", 0.16, duration_s=40.0)
+    _write_run(tmp_path / "adaptive.mcap", "adaptive", 0.07, duration_s=40.0)
+    report = report_from_logs([tmp_path / "asmc.mcap", _cut(tmp_path / "adaptive.mcap", 0.3)], tmp_path / "out")
+    ours = next(line for line in report.table.splitlines() if line.startswith("% reduction, adaptive vs asmc"))
+    assert ours.endswith("  not computed: adaptive marked *")
+    assert report.summary["reduction_pct"] == {} and report.summary["runs"]["asmc"]["caveat"] is None
+
+
+def test_a_grasp_timeout_in_the_log_marks_the_row_as_no_comparison(tmp_path):
+    _write_run(tmp_path / "a.mcap", "adaptive", 0.07, events=[(9.0, "grasp_timeout_abort")])
+    report = report_from_log(tmp_path / "a.mcap", tmp_path / "out")
+    assert f"* adaptive: {NOT_HELD} (grasp_timeout_abort at 9.00 s)" in report.table.splitlines()
+
+
+def test_a_compare_directory_reports_every_run_one_level_down(tmp_path):
+    for controller in ("asmc", "adaptive"):
+        (tmp_path / controller).mkdir()
+        _write_run(tmp_path / controller / "flight.mcap", controller, 0.1)
+    assert find_logs(tmp_path) == [tmp_path / "adaptive" / "flight.mcap", tmp_path / "asmc" / "flight.mcap"]
+    assert find_logs(tmp_path / "asmc") == [tmp_path / "asmc" / "flight.mcap"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(LogError, match=f"^{tmp_path / 'empty'}: no flight.mcap in this directory"):
+        find_logs(tmp_path / "empty")
+
+
+def test_a_log_without_ticks_is_a_log_error_naming_the_path(tmp_path):
+    FlightLog(tmp_path / "idle.mcap", metadata={"controller": "adaptive"}).close()
+    with pytest.raises(LogError, match=f"^{tmp_path / 'idle.mcap'}: no /reference messages, nothing to report"):
+        report_from_log(tmp_path / "idle.mcap", tmp_path / "out")
+
+
+# --- the compare command's rows --------------------------------------------------------------------
+
+def _flight(rms, held=True, outcome="completed"):
+    return {"rms": dict(rms), "outcome": outcome, "grasp": {"triggered": held, "held": held}}
+
+
+def test_swoop_comparison_shows_table_ii_for_its_case_never_table_is_reductions():
+    flights = {"adaptive": _flight(PAPER_TABLE_II["case2"]), "asmc": _flight(PAPER_TABLE_I["asmc"])}
+    comparison = controller_comparison("swoop-grasp:case2", flights, grasp_expected=True)
+    lines = comparison.table.splitlines()
+    paper = next(line for line in lines if line.startswith("% reduction, paper"))
+    assert paper.split()[-1] == "mission" and "none: the paper prints no reduction" in paper  # Table II has no ASMC row
+    assert not any(line.startswith("% reduction, paper (printed)") for line in lines)
+    assert next(line for line in lines if line.startswith("paper case2")).split()[2:] == \
+        ["0.080", "0.050", "0.130", "3.84", "2.61", "1.89", "1.53", "1.41"]
+    assert not any(line.startswith(("paper asmc", "paper adaptive", "paper case1", "paper case3")) for line in lines)
+    assert paper_rows("swoop-grasp:case3") == {"case3": PAPER_TABLE_II["case3"]}
+    pick = controller_comparison("pick-and-place", flights, grasp_expected=True).table.splitlines()
+    printed = next(line for line in pick if line.startswith("% reduction, paper (printed)"))
+    assert printed.split()[-8:] == ["56.2", "28.5", "48.0", "45.5", "52.0", "31.6", "49.3", "48.2"]
+
+
+def test_a_flight_that_did_not_hold_the_object_is_flagged_and_gets_no_reduction():
+    flights = {"adaptive": _flight(PAPER_TABLE_I["adaptive"]), "asmc": _flight(PAPER_TABLE_I["asmc"], held=False)}
+    comparison = controller_comparison("pick-and-place", flights, grasp_expected=True)
+    lines = comparison.table.splitlines()
+    assert next(line for line in lines if line.startswith("asmc")).startswith("asmc *")
+    assert next(line for line in lines if line.startswith("adaptive")).split()[1] == "0.070"  # unmarked
+    assert f"* asmc: {NOT_HELD}" in lines and NOT_HELD == "not a comparison: flight did not hold the object"
+    assert next(line for line in lines if line.startswith("% reduction, adaptive vs asmc")).endswith("not computed: asmc marked *")
+    summary = comparison.summary
+    assert summary["reduction_pct"] == {}
+    assert summary["rows"]["asmc"]["grasp"] == {"triggered": False, "held": False}
+    assert summary["rows"]["asmc"]["outcome"] == "completed" and summary["rows"]["asmc"]["caveat"] == NOT_HELD
+    assert summary["rows"]["adaptive"]["caveat"] is None and summary["rows"]["adaptive"]["rms"] == PAPER_TABLE_I["adaptive"]
+    assert comparison.caveats == {"asmc": NOT_HELD}
+
+
+def test_flights_that_both_held_compare_and_an_unfinished_one_does_not():
+    flights = {"adaptive": _flight(PAPER_TABLE_I["adaptive"]), "asmc": _flight(PAPER_TABLE_I["asmc"])}
+    held = controller_comparison("pick-and-place", flights, grasp_expected=True)
+    assert held.summary["reduction_pct"] == percent_reduction(PAPER_TABLE_I["asmc"], PAPER_TABLE_I["adaptive"])
+    assert "*" not in held.table
+    # a mission with nothing to grasp: not holding is no caveat
+    assert controller_comparison("hover", {c: _flight(f["rms"], held=False) for c, f in flights.items()},
+                                 grasp_expected=False).summary["reduction_pct"]["x_m"] == pytest.approx(56.25)
+    aborted = {**flights, "adaptive": _flight(PAPER_TABLE_I["adaptive"], outcome="aborted: no grasp within the timeout")}
+    comparison = controller_comparison("pick-and-place", aborted, grasp_expected=True)
+    assert comparison.caveats == {"adaptive": "not a comparison: the flight did not complete (aborted: no grasp within the timeout)"}
+    assert comparison.summary["reduction_pct"] == {}
