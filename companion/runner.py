@@ -97,9 +97,12 @@ def summarize(result: RunResult, *, mission: str, backend: str, controller: str,
     }
 
 
-def _progress_printer(stream=sys.stdout) -> Callable[[dict], None]:
+def _progress_printer(stream=None) -> Callable[[dict], None]:
+    """Progress lines on ``stream``, by default whatever standard output is when a line is printed
+    (stderr under ``--json -``)."""
     def show(p: dict) -> None:
-        print(f"  t = {p['t_s']:6.2f} s  {p['step']:<22s} position error {100 * p['pos_error_m']:6.1f} cm", file=stream, flush=True)
+        print(f"  t = {p['t_s']:6.2f} s  {p['step']:<22s} position error {100 * p['pos_error_m']:6.1f} cm",
+              file=stream or sys.stdout, flush=True)
     return show
 
 
@@ -144,7 +147,7 @@ def compare_command(args) -> dict:
     for controller in controllers:
         print(f"flying {mission.id} with {controller} …", flush=True)
         flights[controller] = fly(cfg, mission, backend="sim", controller=controller, seed=args.seed,
-                                  out_dir=base / controller, progress=_progress_printer(sys.stdout))
+                                  out_dir=base / controller, progress=_progress_printer())
         held = (" · object held" if flights[controller]["grasp"]["held"] else " · object NOT held") if grasp_expected else ""
         print(f"  {controller}: {flights[controller]['outcome']}{held}", flush=True)
     comparison = controller_comparison(mission.id, flights, grasp_expected=grasp_expected)

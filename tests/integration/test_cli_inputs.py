@@ -79,11 +79,11 @@ def test_output_paths_are_checked_before_anything_flies(in_tmp, capsys):
 
 
 def test_json_dash_is_standard_output_alone(in_tmp, capsys):
-    code = main(["run", str(HOVER), "--quiet", "--out", str(in_tmp / "run"), "--json", "-"])
+    code = main(["run", str(HOVER), "--out", str(in_tmp / "run"), "--json", "-"])
     out, err = capsys.readouterr()
     assert code == 0
-    summary = json.loads(out)  # nothing but the JSON on stdout
-    assert summary["outcome"] == "completed" and "outcome: completed" in err
+    summary = json.loads(out)  # nothing but the JSON on stdout: progress and table went to stderr
+    assert summary["outcome"] == "completed" and "outcome: completed" in err and "position error" in err
     assert not (in_tmp / "-").exists()
     code = main(["doctor", "--json", "-", "--dynamixel", str(in_tmp / "none"), "--jrk", str(in_tmp / "none")])
     out, err = capsys.readouterr()
