@@ -12,9 +12,21 @@ MAVSDK accepts it as PX4 [reference/mavlink-px4.md §10]. What it does:
   commander calls and world state into MAVLink.
 * Parameters: PARAM_REQUEST_LIST / READ / SET over the commander's ``params``. INT32 values
   use PX4's bytewise encoding: the int's bytes are sent as the float field.
-* Telemetry streams at PX4-like rates, which SET_MESSAGE_INTERVAL changes: ATTITUDE_QUATERNION,
-  HIGHRES_IMU, LOCAL_POSITION_NED, EXTENDED_SYS_STATE, SYS_STATUS and BATTERY_STATUS. It also
-  sends AUTOPILOT_VERSION and HOME_POSITION on request.
+* Telemetry: the streams PX4's *onboard* MAVLink mode sends by default, at its rates
+  (``DEFAULT_STREAM_RATES_HZ``), limited to those PX4 emits on this vehicle indoors: no GNSS, RC,
+  airspeed or distance sensor, camera or gimbal. As on PX4, each message goes out only when its
+  source has something to say. The emulated EKF2 is aided while an external-vision pose is younger
+  than ``EV_FRESH_S`` and then reports the true state; unaided it holds its last position, at rest.
+  LOCAL_POSITION_NED follows the PX4 version: only while aided up to 1.13, every update from 1.14.
+  EKF2 has a global position (GLOBAL_POSITION_INT, HOME_POSITION) only while aided and once
+  SET_GPS_GLOBAL_ORIGIN has given it an origin, which it reports in GPS_GLOBAL_ORIGIN. On the
+  wire everything is NED/FRD, converted from the world's ENU/FLU through ``companion.frames``.
+* SET_MESSAGE_INTERVAL sets any message the emulator can build to a rate, stops it (−1) or
+  restores PX4's default (0; off when PX4 has none). MAV_CMD_REQUEST_MESSAGE (and the legacy
+  GET_HOME_POSITION and REQUEST_AUTOPILOT_CAPABILITIES) sends one at once. As on PX4, an interval
+  for HEARTBEAT or for a message it cannot build is FAILED, and a request it has nothing to send
+  for (a home without a global position, say) is DENIED.
+* The commander's events go out as STATUSTEXT, as PX4 tells the operator why it refused to arm.
 * Setpoints: SET_ATTITUDE_TARGET drives the commander's attitude setpoint. ``thrust_body`` is
   decoded from the raw payload, since pymavlink's ``common`` lacks it. Rate-only setpoints
   (mask 128) are counted, not flown. SET_ACTUATOR_CONTROL_TARGET (group 0) drives the mixer
@@ -50,7 +62,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion import frames
 from companion.types import ActuatorSetpoint, AttitudeSetpoint, FlightMode, PoseSample
 
-from ..world import EV_FRESH_S, CommandResult, SimWorld
+from ..world import EV_FRESH_S, IDLE_THRUST_NORM, CommandResult, SimWorld
 
 VEHICLE_SYSID = 1
 AUTOPILOT_COMPID = 1
@@ -58,6 +70,7 @@ DEFAULT_PX4_VERSION = (1, 15, 4)  # a current release; (1, 13, x) for the actuat
 FORCE_MAGIC = 21196.0  # COMPONENT_ARM_DISARM param2: force (disarm in the air = kill)
 PHYSICS_CHUNK_S = 0.005  # physics advanced between socket polls
 MAX_DATAGRAMS_PER_POLL = 64
+_DUE_TOLERANCE_S = 1e-4  # a stream this close to due is sent now rather than after another poll [ASM]
 
 # PX4 main modes and AUTO sub-modes [SRC: PX4 px4_custom_mode.h]
 _MAIN_MANUAL, _MAIN_POSCTL, _MAIN_AUTO, _MAIN_OFFBOARD, _MAIN_STABILIZED = 1, 3, 4, 6, 7
@@ -80,16 +93,46 @@ INT32_PARAMS = frozenset({
     "EKF2_HGT_REF", "EKF2_AID_MASK", "EKF2_HGT_MODE", "SYS_FAILURE_EN", "COM_DLL_EXCEPT", "EKF2_NOAID_TOUT",
 })
 
-# Telemetry streams and their default rates [ASM: of the order PX4 uses on an onboard link]
+# The streams PX4's onboard MAVLink mode sends by default, at its rates [SRC: PX4-Autopilot
+# src/modules/mavlink/mavlink_main.cpp, streams_mode_onboard, main at 002d0ab4fd6a (2026); the
+# MAVLINK_MODE_ONBOARD case of configure_streams_to_default at 51c6bbd58af3 (PX4 ≤ 1.13) has the
+# same rate for every stream below]. Listed are those PX4 emits on this vehicle: a PX4
+# stream sends only when its uORB topic is published, and here nothing publishes the sources of
+# CAMERA_TRIGGER, CAMERA_IMAGE_CAPTURED, MOUNT_ORIENTATION, GIMBAL_* (no camera, no gimbal),
+# DISTANCE_SENSOR, OBSTACLE_DISTANCE, OPTICAL_FLOW_RAD (no such sensor), GPS_RAW_INT, GPS2_RAW,
+# GPS_STATUS, GNSS_INTEGRITY (no GNSS), RC_CHANNELS (no RC receiver), WIND_COV (EKF2 estimates
+# wind only with airspeed or drag fusion), NAV_CONTROLLER_OUTPUT, POSITION_TARGET_GLOBAL_INT,
+# ORBIT_EXECUTION_STATUS, TIME_ESTIMATE_TO_TARGET (fixed-wing, mission and orbit controllers),
+# DEBUG*, NAMED_VALUE_FLOAT, nor [ASM: none of that hardware] ESC_INFO, ESC_STATUS, RAW_RPM,
+# EFI_STATUS, HYGROMETER_SENSOR, ADSB_VEHICLE, OPEN_DRONE_ID_*.
+# PX4 does send these, but they are not emulated (no MAVSDK Telemetry subscription reads them, and
+# the world does not expose their source): SERVO_OUTPUT_RAW_0 10 Hz, POSITION_TARGET_LOCAL_NED
+# 10 Hz, VIBRATION 0.5 Hz, LINK_NODE_STATUS 1 Hz, AVAILABLE_MODES 0.3 Hz, CURRENT_MODE 0.5 Hz.
 DEFAULT_STREAM_RATES_HZ = {
-    mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
-    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
-    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
-    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
-    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
-    mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: 50.0,
-    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,  # SRC: mavlink_main.cpp, "constant rate stream, rate never adjusted"
+    mavlink.MAVLINK_MSG_ID_TIMESYNC: 10.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: 50.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 100.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_ALTITUDE: 10.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_ODOMETRY: 30.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: 10.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,  # SRC
+    mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 1.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 50.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0,  # SRC; sent only when the origin changes
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,  # SRC
+    mavlink.MAVLINK_MSG_ID_PING: 1.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE: 1.0,  # SRC (main; absent from the ≤ 1.13 table)
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 5.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,  # SRC
+    mavlink.MAVLINK_MSG_ID_VFR_HUD: 10.0,  # SRC
 }
+# LOCAL_POSITION_NED on every EKF2 update, valid or not, from this version on [SRC: PX4 PR 20389,
+# merged 2022-10, "always publish on update, not just when xy and v_xy valid"]
+LOCAL_POSITION_UNAIDED_FROM = (1, 14)
 
 _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
@@ -110,8 +153,30 @@ _MAVLINK2_HEADER_LEN = 10
 _FUSED_ESTIMATORS = (mavlink.MAV_ESTIMATOR_TYPE_UNKNOWN, mavlink.MAV_ESTIMATOR_TYPE_VISION,
                      mavlink.MAV_ESTIMATOR_TYPE_VIO)
 _UINT16_UNKNOWN = 0xFFFF
-ROOM_PRESSURE_HPA = 1013.25  # ASM: standard atmosphere, for HIGHRES_IMU's barometer fields
+_HIGHRES_IMU_FIELDS = (0b111111 | mavlink.HIGHRES_IMU_UPDATED_ABS_PRESSURE | mavlink.HIGHRES_IMU_UPDATED_PRESSURE_ALT
+                       | mavlink.HIGHRES_IMU_UPDATED_TEMPERATURE)  # accel, gyro and the barometer
+# EKF2's solution status fusing vision position, height and velocity, and unaided
+# [SRC: Ekf::get_ekf_soln_status; ASM: vision is its only height source]
+_AIDED_SOLUTION = (mavlink.ESTIMATOR_ATTITUDE | mavlink.ESTIMATOR_VELOCITY_HORIZ | mavlink.ESTIMATOR_VELOCITY_VERT
+                   | mavlink.ESTIMATOR_POS_HORIZ_REL | mavlink.ESTIMATOR_POS_HORIZ_ABS | mavlink.ESTIMATOR_POS_VERT_ABS
+                   | mavlink.ESTIMATOR_PRED_POS_HORIZ_REL | mavlink.ESTIMATOR_PRED_POS_HORIZ_ABS)
+_UNAIDED_SOLUTION = mavlink.ESTIMATOR_ATTITUDE | mavlink.ESTIMATOR_CONST_POS_MODE
+_STATUSTEXT_LEN = 50  # SRC: MAVLink STATUSTEXT text[50]; longer events are cut, not chunked [ASM]
 ROOM_TEMPERATURE_DEGC = 20.0  # ASM
+ROOM_ALTITUDE_M = 0.0  # the room's floor in the standard atmosphere [ASM: sea level]
+SEA_LEVEL_PRESSURE_PA = 101325.0  # SRC: ISA
+ISA_LAPSE_PER_M = 0.0065 / 288.15  # SRC: ISA troposphere, lapse rate / sea-level temperature
+ISA_PRESSURE_EXPONENT = 5.25588  # SRC: ISA troposphere, g M / (R L)
+EARTH_RADIUS_M = 6371000.0  # SRC: PX4 lib/geo CONSTANTS_RADIUS_OF_EARTH
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """What the emulated EKF2 publishes as its local position and velocity (NED)."""
+
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    aided: bool  # fusing external vision: position and velocity valid
 
 
 @dataclass(frozen=True)
@@ -227,7 +292,17 @@ class Px4Emulator:
         self._thread = threading.Thread(target=self._run, name="px4-emulator", daemon=True)
         self._wall0 = math.nan
         self._world_t0 = world.t_s
+        # home: where the vehicle rests at start-up [ASM: PX4 sets it there, level, at the start heading]
         self._home_ned_m = frames.enu_to_ned(world.plant.pos_enu_m)
+        q_start_ned_frd = frames.quat_enu_flu_to_ned_frd(world.plant.q_wxyz)
+        self._home_heading_rad = float(frames.quat_to_euler_zyx(q_start_ned_frd)[2])
+        self._held_pos_ned_m = np.zeros(3)  # EKF2 starts at its local origin
+        self._attitude_t_s = math.nan
+        self._attitude: tuple[np.ndarray, np.ndarray] | None = None
+        self._global_origin: tuple[float, float, float] | None = None  # lat °, lon °, alt m AMSL
+        self._announced_origin: tuple[float, float, float] | None = None
+        self._events_told = len(world.commander.events)
+        self._ping_seq = 0
         self._shown_state: tuple | None = None
         self.counters = EmulatorCounters()
         self.mode_history: list[ModeChange] = []
@@ -366,15 +441,26 @@ class Px4Emulator:
         if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_interval(_as_int(p[0]), p[1]), None
         if command == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            reply = self._message(_as_int(p[0]))
-            return (CommandResult.ACCEPTED if reply is not None else CommandResult.UNSUPPORTED), reply
+            return self._request(_as_int(p[0]))
+        if command == mavlink.MAV_CMD_GET_HOME_POSITION:
+            return self._request(mavlink.MAVLINK_MSG_ID_HOME_POSITION)
         if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            return CommandResult.ACCEPTED, self._autopilot_version()
+            return self._request(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         return CommandResult.UNSUPPORTED, None
 
+    def _request(self, msg_id: int | None):
+        """PX4 builds the message at once; DENIED when it has nothing to send [SRC: mavlink_receiver.cpp
+        handle_request_message_command]."""
+        if msg_id == mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+            self._announced_origin = None  # the on-change stream sends on request too
+        builder = self._builders.get(msg_id)
+        reply = builder(self) if builder is not None else None
+        return (CommandResult.ACCEPTED if reply is not None else CommandResult.DENIED), reply
+
     def _set_interval(self, msg_id: int | None, interval_us: float) -> CommandResult:
-        if msg_id not in self._builders or not math.isfinite(interval_us):
-            return CommandResult.UNSUPPORTED
+        # FAILED for HEARTBEAT and for what has no stream [SRC: mavlink_receiver.cpp set_message_interval]
+        if msg_id not in self._builders or msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT or not math.isfinite(interval_us):
+            return CommandResult.FAILED
         if interval_us < 0:
             self._periods_s.pop(msg_id, None)
         elif interval_us == 0:
@@ -447,6 +533,16 @@ class Px4Emulator:
         self.world.commander.external_pose(PoseSample(
             t_s=self.world.t_s, pos_enu_m=frames.ned_to_enu(pos_ned), q_wxyz=frames.quat_ned_frd_to_enu_flu(q_ned)))
 
+    def _on_set_gps_global_origin(self, msg, now: float) -> None:
+        if msg.target_system != VEHICLE_SYSID:
+            return
+        lat_deg, lon_deg, alt_m = msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3
+        if abs(lat_deg) <= 90.0 and abs(lon_deg) <= 180.0:
+            self._global_origin = (lat_deg, lon_deg, alt_m)  # EKF2 takes it: it is not GNSS-aided
+        _, reply = self._request(mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)  # PX4 answers with the origin
+        if reply is not None:
+            self._encoder.send(reply)
+
     # --- parameters -----------------------------------------------------------------------------
 
     def _on_param_request_list(self, msg, now: float) -> None:
@@ -508,6 +604,7 @@ class Px4Emulator:
         "SET_ATTITUDE_TARGET": _on_set_attitude_target,
         "SET_ACTUATOR_CONTROL_TARGET": _on_set_actuator_control_target,
         "ODOMETRY": _on_odometry,
+        "SET_GPS_GLOBAL_ORIGIN": _on_set_gps_global_origin,
         "PARAM_REQUEST_LIST": _on_param_request_list,
         "PARAM_REQUEST_READ": _on_param_request_read,
         "PARAM_SET": _on_param_set,
@@ -522,8 +619,10 @@ class Px4Emulator:
         return self.world.t_s - self.world.commander.ev_pose_t_s <= EV_FRESH_S
 
     def _show_state(self, now: float) -> None:
-        """Record and announce (extra HEARTBEAT, SYS_STATUS first) any change of mode, arming or health."""
+        """Tell new commander events; record and announce (extra HEARTBEAT, SYS_STATUS first) any
+        change of mode, arming or health."""
         c = self.world.commander
+        self._tell_events()
         state = (c.mode, c.armed, self._ev_fresh())
         if state == self._shown_state:
             return
@@ -538,16 +637,25 @@ class Px4Emulator:
         if self._writer.peer is None:
             return
         for msg_id, period_s in list(self._periods_s.items()):
-            due = self._next_due.get(msg_id, now)
-            if now + 1e-4 >= due:
-                self._next_due[msg_id] = max(due + period_s, now)
+            due = self._next_due.get(msg_id, now)  # a stream just (re)configured goes out at once
+            if now + _DUE_TOLERANCE_S >= due:
+                # then on a grid of its period counted from start-up, so that streams of commensurate
+                # rates fall due together and share one world snapshot
+                slots_s = math.floor((now + _DUE_TOLERANCE_S - self._wall0) / period_s) + 1
+                self._next_due[msg_id] = self._wall0 + slots_s * period_s
                 message = self._builders[msg_id](self)
                 if message is not None:
                     self._encoder.send(message)
 
-    def _message(self, msg_id: int | None):
-        builder = self._builders.get(msg_id)
-        return builder(self) if builder is not None else None
+    def _tell_events(self) -> None:
+        events = self.world.commander.events
+        if self._writer.peer is not None:
+            for _, what in events[self._events_told:]:
+                # [ASM: PX4 reports refusals and failsafes as critical, the rest as information]
+                refused = "denied" in what or "failsafe" in what
+                severity = mavlink.MAV_SEVERITY_CRITICAL if refused else mavlink.MAV_SEVERITY_INFO
+                self._encoder.send(mavlink.MAVLink_statustext_message(severity, what.encode()[:_STATUSTEXT_LEN]))
+        self._events_told = len(events)
 
     def _send_heartbeat(self) -> None:
         self._encoder.send(self._heartbeat())
@@ -584,31 +692,205 @@ class Px4Emulator:
             landed = mavlink.MAV_LANDED_STATE_IN_AIR
         return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
 
+    # --- what the emulated EKF2 and sensors report ------------------------------------------------
+
+    def _attitude_ned_frd(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q_ned_frd, body rates FRD in rad/s): EKF2's attitude is the true one [ASM]. Computed once
+        per world step: several streams fall due together and the conversion is not cheap."""
+        p = self.world.plant
+        if self._attitude_t_s != p.t_s:
+            self._attitude = (frames.quat_enu_flu_to_ned_frd(p.q_wxyz), frames.flu_to_frd(p.omega_flu_rad_s))
+            self._attitude_t_s = p.t_s
+        return self._attitude
+
+    def _heading_rad(self) -> float:
+        """Heading in NED, [0, 2π)."""
+        q_ned_frd, _ = self._attitude_ned_frd()
+        return float(frames.quat_to_euler_zyx(q_ned_frd)[2]) % (2 * math.pi)
+
+    def _estimate(self) -> Estimate:
+        """Aided, the true position and velocity; unaided, EKF2 holds the last position, at rest [ASM:
+        its constant-position mode, without the dead-reckoning drift]."""
+        if self._ev_fresh():
+            p = self.world.plant
+            self._held_pos_ned_m = frames.enu_to_ned(p.pos_enu_m)
+            return Estimate(self._held_pos_ned_m, frames.enu_to_ned(p.vel_enu_m_s), aided=True)
+        return Estimate(self._held_pos_ned_m, np.zeros(3), aided=False)
+
+    def _has_global_position(self, estimate: Estimate) -> bool:
+        return estimate.aided and self._global_origin is not None
+
+    def _geodetic(self, pos_ned_m: np.ndarray) -> tuple[float, float, float]:
+        """(lat °, lon °, alt m AMSL) of a local NED position, about EKF2's global origin."""
+        lat0_deg, lon0_deg, alt0_m = self._global_origin
+        north_m, east_m, down_m = map(float, pos_ned_m)
+        # DER: flat-earth projection about the origin; PX4's azimuthal-equidistant one differs by far
+        # less than a millimetre across a room
+        lat_deg = lat0_deg + math.degrees(north_m / EARTH_RADIUS_M)
+        lon_deg = lon0_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))))
+        return lat_deg, lon_deg, alt0_m - down_m
+
+    def _baro_altitude_m(self) -> float:
+        """The barometer's altitude AMSL: the room's plus the height in it [ASM: no baro noise or drift]."""
+        return ROOM_ALTITUDE_M + float(self.world.plant.pos_enu_m[2])
+
+    def _pressure_hpa(self) -> float:
+        """Standard-atmosphere pressure at the barometer's altitude [DER: ISA troposphere]."""
+        pa = SEA_LEVEL_PRESSURE_PA * (1.0 - ISA_LAPSE_PER_M * self._baro_altitude_m()) ** ISA_PRESSURE_EXPONENT
+        return pa / 100.0
+
+    def _thrust_norm(self) -> float:
+        """The collective thrust PX4 is commanding, 0..1."""
+        c = self.world.commander
+        if not c.armed:
+            return 0.0
+        if c.mode is FlightMode.OFFBOARD and c.setpoint is not None:
+            return float(c.setpoint.thrust_norm)
+        # [ASM: PX4's own controllers idle on the ground and hover near MPC_THR_HOVER]
+        return IDLE_THRUST_NORM if self.world.plant.on_ground else float(c.params["MPC_THR_HOVER"])
+
+    # --- message builders: the message now, or None when PX4 would send nothing ---------------
+
+    def _timesync(self):
+        return mavlink.MAVLink_timesync_message(0, time.monotonic_ns())  # PX4 asks; the companion answers
+
+    def _ping(self):
+        self._ping_seq = (self._ping_seq + 1) & 0xFFFFFFFF
+        return mavlink.MAVLink_ping_message(self._boot_us(), self._ping_seq, 0, 0)  # to everyone
+
+    def _system_time(self):
+        # [ASM: the companion has set PX4's clock, so PX4 sends the host's]
+        return mavlink.MAVLink_system_time_message(time.time_ns() // 1000, self._boot_ms())
+
+    def _attitude(self):
+        q_ned_frd, rates_frd_rad_s = self._attitude_ned_frd()
+        roll_rad, pitch_rad, yaw_rad = frames.quat_to_euler_zyx(q_ned_frd)
+        return mavlink.MAVLink_attitude_message(self._boot_ms(), float(roll_rad), float(pitch_rad), float(yaw_rad),
+                                                *map(float, rates_frd_rad_s))
+
     def _attitude_quaternion(self):
-        tel = self.world.telemetry()
-        q = frames.quat_enu_flu_to_ned_frd(tel.q_wxyz)
-        rates = frames.flu_to_frd(tel.rates_flu_rad_s)
-        return mavlink.MAVLink_attitude_quaternion_message(self._boot_ms(), *map(float, q), *map(float, rates))
+        q_ned_frd, rates_frd_rad_s = self._attitude_ned_frd()
+        return mavlink.MAVLink_attitude_quaternion_message(self._boot_ms(), *map(float, q_ned_frd),
+                                                           *map(float, rates_frd_rad_s))
+
+    def _attitude_target(self):
+        """The offboard attitude setpoint being flown. PX4 also reports its own controllers' in
+        HOLD and LAND, which the world does not expose."""
+        c = self.world.commander
+        if c.mode is not FlightMode.OFFBOARD or not isinstance(c.setpoint, AttitudeSetpoint):
+            return None
+        q_ned_frd = frames.quat_enu_flu_to_ned_frd(c.setpoint.q_wxyz)
+        # body rates: PX4's attitude-controller output, not modelled [ASM: 0]
+        return mavlink.MAVLink_attitude_target_message(self._boot_ms(), 0, list(map(float, q_ned_frd)), 0.0, 0.0, 0.0,
+                                                       float(c.setpoint.thrust_norm))
 
     def _highres_imu(self):
         imu = self.world.imu()
         if imu is None:
             return None
-        acc, gyro = frames.flu_to_frd(imu.accel_flu_m_s2), frames.flu_to_frd(imu.gyro_flu_rad_s)
-        return mavlink.MAVLink_highres_imu_message(int(imu.t_s * 1e6), *map(float, acc), *map(float, gyro),
-                                                   0.0, 0.0, 0.0, ROOM_PRESSURE_HPA, 0.0, 0.0,
-                                                   ROOM_TEMPERATURE_DEGC, 0b111111)
+        acc_frd_m_s2, gyro_frd_rad_s = frames.flu_to_frd(imu.accel_flu_m_s2), frames.flu_to_frd(imu.gyro_flu_rad_s)
+        return mavlink.MAVLink_highres_imu_message(int(imu.t_s * 1e6), *map(float, acc_frd_m_s2),
+                                                   *map(float, gyro_frd_rad_s), 0.0, 0.0, 0.0, self._pressure_hpa(),
+                                                   0.0, self._baro_altitude_m(), ROOM_TEMPERATURE_DEGC,
+                                                   _HIGHRES_IMU_FIELDS)
+
+    def _scaled_imu(self):
+        imu = self.world.imu()
+        if imu is None:
+            return None
+        acc_frd_mg = frames.flu_to_frd(imu.accel_flu_m_s2) / frames.GRAVITY_M_S2 * 1000.0
+        gyro_frd_mrad_s = frames.flu_to_frd(imu.gyro_flu_rad_s) * 1000.0
+        return mavlink.MAVLink_scaled_imu_message(self._boot_ms(), *map(_int16, acc_frd_mg),
+                                                  *map(_int16, gyro_frd_mrad_s), 0, 0, 0,
+                                                  round(ROOM_TEMPERATURE_DEGC * 100))  # no magnetometer model
+
+    def _scaled_pressure(self):
+        # no differential-pressure (airspeed) sensor: PX4 leaves press_diff at 0
+        return mavlink.MAVLink_scaled_pressure_message(self._boot_ms(), self._pressure_hpa(), 0.0,
+                                                       round(ROOM_TEMPERATURE_DEGC * 100), 0)
 
     def _local_position_ned(self):
-        if not self._ev_fresh():
-            return None  # EKF2 has no position to report without external vision
-        p = self.world.plant
-        pos, vel = frames.enu_to_ned(p.pos_enu_m), frames.enu_to_ned(p.vel_enu_m_s)
-        return mavlink.MAVLink_local_position_ned_message(self._boot_ms(), *map(float, pos), *map(float, vel))
+        estimate = self._estimate()
+        if not estimate.aided and self.px4_version[:2] < LOCAL_POSITION_UNAIDED_FROM:
+            return None
+        return mavlink.MAVLink_local_position_ned_message(self._boot_ms(), *map(float, estimate.pos_ned_m),
+                                                          *map(float, estimate.vel_ned_m_s))
+
+    def _odometry(self):
+        """EKF2's odometry, published on every update, aided or not [SRC: EKF2 PublishOdometry]; the
+        layout of PX4 ≥ 1.14 (velocity in NED, so the child frame is LOCAL_NED too)."""
+        estimate = self._estimate()
+        q_ned_frd, rates_frd_rad_s = self._attitude_ned_frd()
+        unknown = [math.nan] * 21  # [ASM: the emulated EKF2 reports no variances]
+        return mavlink.MAVLink_odometry_message(
+            self._boot_us(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
+            *map(float, estimate.pos_ned_m), list(map(float, q_ned_frd)), *map(float, estimate.vel_ned_m_s),
+            *map(float, rates_frd_rad_s), unknown, unknown, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 0)
+
+    def _altitude(self):
+        """Baro altitude always; the estimator's heights only while aided [SRC: ALTITUDE.hpp; ASM:
+        vision is EKF2's only height source]."""
+        estimate = self._estimate()
+        baro_m, unknown = self._baro_altitude_m(), math.nan
+        if not estimate.aided:
+            return mavlink.MAVLink_altitude_message(self._boot_us(), baro_m, *[unknown] * 5)
+        down_m = float(estimate.pos_ned_m[2])
+        if self._global_origin is not None:  # a global height, and a home altitude to be relative to
+            amsl_m, relative_m = self._global_origin[2] - down_m, float(self._home_ned_m[2]) - down_m
+        else:
+            amsl_m, relative_m = baro_m, -down_m
+        return mavlink.MAVLink_altitude_message(self._boot_us(), baro_m, amsl_m, -down_m, relative_m, unknown, unknown)
+
+    def _vfr_hud(self):
+        estimate = self._estimate()
+        vel_ned_m_s = estimate.vel_ned_m_s
+        if self._has_global_position(estimate):
+            alt_m = self._geodetic(estimate.pos_ned_m)[2]
+        else:
+            alt_m = self._baro_altitude_m()  # PX4's fall-back
+        climb_m_s = -float(vel_ned_m_s[2]) if estimate.aided else 0.0  # PX4 leaves it 0 when invalid
+        return mavlink.MAVLink_vfr_hud_message(
+            math.nan, math.hypot(float(vel_ned_m_s[0]), float(vel_ned_m_s[1])),  # no airspeed sensor: NaN
+            int(math.degrees(self._heading_rad())), round(100.0 * self._thrust_norm()), alt_m, climb_m_s)
+
+    def _estimator_status(self):
+        """Solution flags by EKF2's rules [SRC: Ekf::get_ekf_soln_status, vision aiding position,
+        height and velocity]; innovations and accuracies of an exact estimate [ASM]."""
+        aided = self._estimate().aided
+        flags = _AIDED_SOLUTION if aided else _UNAIDED_SOLUTION
+        accuracy_m = 0.0 if aided else math.nan
+        return mavlink.MAVLink_estimator_status_message(self._boot_us(), flags, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                                        accuracy_m, accuracy_m)
+
+    def _global_position_int(self):
+        estimate = self._estimate()
+        if not self._has_global_position(estimate):
+            return None  # EKF2 publishes no global position
+        lat_deg, lon_deg, alt_m = self._geodetic(estimate.pos_ned_m)
+        home_alt_m = self._geodetic(self._home_ned_m)[2]
+        vel_ned_cm_s = estimate.vel_ned_m_s * 100.0
+        return mavlink.MAVLink_global_position_int_message(
+            self._boot_ms(), round(lat_deg * 1e7), round(lon_deg * 1e7), round(alt_m * 1000),
+            round((alt_m - home_alt_m) * 1000), *map(_int16, vel_ned_cm_s),
+            round(math.degrees(self._heading_rad()) * 100) % 36000)
+
+    def _gps_global_origin(self):
+        origin = self._global_origin
+        if origin is None or origin == self._announced_origin:
+            return None  # PX4 sends it when the origin changes, and on request
+        self._announced_origin = origin
+        lat_deg, lon_deg, alt_m = origin
+        return mavlink.MAVLink_gps_global_origin_message(round(lat_deg * 1e7), round(lon_deg * 1e7),
+                                                         round(alt_m * 1000), self._boot_us())
 
     def _home_position(self):
-        north, east, down = map(float, self._home_ned_m)
-        return mavlink.MAVLink_home_position_message(0, 0, 0, north, east, down, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
+        if not self._has_global_position(self._estimate()):
+            return None  # PX4 sends home only once it has a global one [SRC: HOME_POSITION.hpp, valid_hpos]
+        lat_deg, lon_deg, alt_m = self._geodetic(self._home_ned_m)
+        q_home = frames.euler_zyx_to_quat(np.array([0.0, 0.0, self._home_heading_rad]))
+        return mavlink.MAVLink_home_position_message(
+            round(lat_deg * 1e7), round(lon_deg * 1e7), round(alt_m * 1000), *map(float, self._home_ned_m),
+            list(map(float, q_home)), 0.0, 0.0, 0.0, self._boot_us())
 
     def _autopilot_version(self):
         major, minor, patch = self.px4_version
@@ -617,23 +899,44 @@ class Px4Emulator:
             _CAPABILITIES, (major << 24) | (minor << 16) | (patch << 8) | release, 0, 0, 0,
             [0] * 8, [0] * 8, [0] * 8, 0, 0, 0, [0] * 18)
 
+    def _boot_us(self) -> int:
+        return int((self.world.t_s - self._world_t0) * 1e6)
+
     def _boot_ms(self) -> int:
         return int((self.world.t_s - self._world_t0) * 1000) & 0xFFFFFFFF
 
     _builders = {
         mavlink.MAVLINK_MSG_ID_HEARTBEAT: _heartbeat,
+        mavlink.MAVLINK_MSG_ID_TIMESYNC: _timesync,
+        mavlink.MAVLINK_MSG_ID_PING: _ping,
+        mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: _system_time,
         mavlink.MAVLINK_MSG_ID_SYS_STATUS: _sys_status,
         mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: _battery_status,
         mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: _extended_sys_state,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE: _attitude,
         mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: _attitude_quaternion,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: _attitude_target,
         mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: _highres_imu,
+        mavlink.MAVLINK_MSG_ID_SCALED_IMU: _scaled_imu,  # PX4 has the stream; off on an onboard link
+        mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE: _scaled_pressure,
         mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: _local_position_ned,
+        mavlink.MAVLINK_MSG_ID_ODOMETRY: _odometry,
+        mavlink.MAVLINK_MSG_ID_ALTITUDE: _altitude,
+        mavlink.MAVLINK_MSG_ID_VFR_HUD: _vfr_hud,
+        mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: _estimator_status,
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _global_position_int,
+        mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: _gps_global_origin,
         mavlink.MAVLINK_MSG_ID_HOME_POSITION: _home_position,
         mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _autopilot_version,
     }
 
 
 # --- encodings ------------------------------------------------------------------------------------
+
+def _int16(value: float) -> int:
+    """A scaled reading for an int16 field, saturated rather than wrapped."""
+    return int(min(max(round(float(value)), -32768), 32767))
+
 
 def _as_int(value: float) -> int | None:
     """A COMMAND_LONG parameter as an integer; None for NaN (unused) or inf."""

@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion import frames
 from companion.config import load_vehicle
 from companion.types import ActuatorSetpoint, FlightMode
-from sim.emulators.px4 import Px4Emulator
+from sim.emulators.px4 import EARTH_RADIUS_M, Px4Emulator
 from sim.plant import Scene
 from sim.world import SimWorld
 
@@ -30,6 +30,7 @@ HOLD_MODE = (4 << 16) | (3 << 24)
 LAND_MODE = (4 << 16) | (6 << 24)
 NAN = math.nan
 MAV_FRAME_MOCAP_NED = 14  # "RESERVED_14" in pymavlink 2.4.50's common dialect
+REST_JITTER_M = 0.01  # how far a vehicle resting on its feet moves between two readings [ASM]
 
 
 class RawCompanion:
@@ -109,11 +110,11 @@ def attitude_target(thrust: float, type_mask: int = 7):
 
 @pytest.fixture
 def make_vehicle():
-    """Start an emulated vehicle (parameter overrides, PX4 version) and a companion talking to it."""
+    """Start an emulated vehicle (parameter overrides, PX4 version, scene) and a companion talking to it."""
     started = []
 
-    def make(params=None, px4_version=(1, 15, 4)):
-        world = SimWorld(load_vehicle(), Scene(), seed=1)
+    def make(params=None, px4_version=(1, 15, 4), scene=None):
+        world = SimWorld(load_vehicle(), scene or Scene(), seed=1)
         emulator = Px4Emulator(world, params=params, px4_version=px4_version).start()
         companion = RawCompanion(emulator)
         started.append((emulator, companion))
@@ -310,15 +311,150 @@ def test_messages_from_a_foreign_system_are_ignored(vehicle):
     intruder.close()
 
 
-def test_local_position_streams_only_with_external_vision(vehicle):
-    _, companion = vehicle
-    assert not [m for m in companion.pump(0.3) if m.get_type() == "LOCAL_POSITION_NED"]
+def of_type(messages: list, kind: str) -> list:
+    return [m for m in messages if m.get_type() == kind]
+
+
+def true_position_ned(emulator: Px4Emulator) -> np.ndarray:
+    with emulator.world_lock:
+        return frames.enu_to_ned(emulator.world.plant.pos_enu_m)
+
+
+def test_px4_1_13_streams_local_position_only_with_external_vision(make_vehicle):
+    emulator, companion = make_vehicle(px4_version=(1, 13, 3))
+    assert not of_type(companion.pump(0.3), "LOCAL_POSITION_NED")
     companion.send(odometry())
     got = companion.pump(0.3)
-    assert [m for m in got if m.get_type() == "LOCAL_POSITION_NED"]
-    status = [m for m in got if m.get_type() == "SYS_STATUS"][-1]
+    local = of_type(got, "LOCAL_POSITION_NED")[-1]
+    assert (local.x, local.y, local.z) == pytest.approx(tuple(true_position_ned(emulator)), abs=REST_JITTER_M)
+    status = of_type(got, "SYS_STATUS")[-1]
     prearm = mavlink.MAV_SYS_STATUS_PREARM_CHECK | mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION
     assert status.onboard_control_sensors_health & prearm == prearm
+
+
+def test_px4_1_15_streams_local_position_and_odometry_unaided_held_at_rest(vehicle):
+    emulator, companion = vehicle
+    got = companion.pump(0.3)
+    status = of_type(got, "SYS_STATUS")[-1]
+    assert not status.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+    held = of_type(got, "LOCAL_POSITION_NED")  # EKF2's origin, where it started, at rest
+    assert held and all((m.x, m.y, m.z, m.vx, m.vy, m.vz) == (0.0,) * 6 for m in held)
+    odom = of_type(got, "ODOMETRY")[-1]
+    assert (odom.x, odom.y, odom.z) == (0.0, 0.0, 0.0)
+    assert (odom.frame_id, odom.child_frame_id, odom.estimator_type) == (
+        mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT)
+    unaided = companion.wait_for(lambda m: m.get_type() == "ESTIMATOR_STATUS", within_s=1.5)
+    assert unaided.flags & mavlink.ESTIMATOR_CONST_POS_MODE
+
+    companion.send(odometry())
+    got = companion.pump(0.3)
+    pos_ned = tuple(true_position_ned(emulator))
+    local, odom = of_type(got, "LOCAL_POSITION_NED")[-1], of_type(got, "ODOMETRY")[-1]
+    assert (local.x, local.y, local.z) == pytest.approx(pos_ned, abs=REST_JITTER_M)
+    assert (odom.x, odom.y, odom.z) == pytest.approx(pos_ned, abs=REST_JITTER_M)
+    aided = companion.wait_for(lambda m: m.get_type() == "ESTIMATOR_STATUS", within_s=1.5, keep_sending=odometry)
+    assert aided.flags & mavlink.ESTIMATOR_POS_HORIZ_REL and not aided.flags & mavlink.ESTIMATOR_CONST_POS_MODE
+
+
+def test_attitude_angles_are_the_quaternions_euler_angles(make_vehicle):
+    _, companion = make_vehicle(scene=Scene(start_yaw_rad=0.5))  # nose 0.5 rad left of east
+    got = companion.pump(0.3)
+    quaternions = {m.time_boot_ms: m for m in of_type(got, "ATTITUDE_QUATERNION")}
+    pairs = [(euler, quaternions[euler.time_boot_ms]) for euler in of_type(got, "ATTITUDE")
+             if euler.time_boot_ms in quaternions]
+    assert pairs
+    for euler, quat in pairs:
+        rpy_rad = frames.quat_to_euler_zyx(np.array([quat.q1, quat.q2, quat.q3, quat.q4]))
+        assert (euler.roll, euler.pitch, euler.yaw) == pytest.approx(tuple(rpy_rad), abs=1e-6)
+        assert (euler.rollspeed, euler.pitchspeed, euler.yawspeed) == pytest.approx(
+            (quat.rollspeed, quat.pitchspeed, quat.yawspeed), abs=1e-6)
+    heading_rad = float(frames.yaw_enu_to_ned(0.5)) % (2 * math.pi)
+    assert of_type(got, "ATTITUDE")[-1].yaw % (2 * math.pi) == pytest.approx(heading_rad, abs=0.01)
+    assert abs(of_type(got, "VFR_HUD")[-1].heading - math.degrees(heading_rad)) <= 1.0
+
+
+def test_barometer_streams_always_and_estimator_heights_only_with_vision(vehicle):
+    emulator, companion = vehicle
+    got = companion.pump(0.3)
+    with emulator.world_lock:
+        height_m = float(emulator.world.plant.pos_enu_m[2])
+    altitude = of_type(got, "ALTITUDE")[-1]
+    assert altitude.altitude_monotonic == pytest.approx(height_m, abs=REST_JITTER_M)  # the room at sea level
+    assert math.isnan(altitude.altitude_local) and math.isnan(altitude.altitude_amsl)
+    pressure = of_type(got, "SCALED_PRESSURE")[-1]
+    assert pressure.press_abs == pytest.approx(1013.25 - 0.12 * height_m, abs=0.01)  # ≈ 12 Pa per metre
+    assert of_type(got, "HIGHRES_IMU")[-1].abs_pressure == pytest.approx(pressure.press_abs, abs=0.01)
+    hud = of_type(got, "VFR_HUD")[-1]
+    assert math.isnan(hud.airspeed) and hud.groundspeed == 0.0 and hud.throttle == 0
+    assert hud.alt == pytest.approx(height_m, abs=REST_JITTER_M)
+    companion.send(odometry())
+    altitude = of_type(companion.pump(0.3), "ALTITUDE")[-1]
+    assert altitude.altitude_local == pytest.approx(height_m, abs=REST_JITTER_M)
+    assert altitude.altitude_relative == pytest.approx(altitude.altitude_local)  # no home altitude yet
+
+
+def test_global_position_needs_an_origin_and_vision(vehicle):
+    emulator, companion = vehicle
+    companion.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+    assert companion.wait_for(ack_for(512)).result == mavlink.MAV_RESULT_DENIED  # no global position, no home
+    lat_e7, lon_e7, alt_mm = 473977420, 85455940, 488000
+    companion.send(mavlink.MAVLink_set_gps_global_origin_message(1, lat_e7, lon_e7, alt_mm))
+    origin = companion.wait_for(lambda m: m.get_type() == "GPS_GLOBAL_ORIGIN", within_s=0.5)
+    assert (origin.latitude, origin.longitude, origin.altitude) == (lat_e7, lon_e7, alt_mm)
+    got = companion.pump(1.2)
+    assert not of_type(got, "GPS_GLOBAL_ORIGIN")  # sent again only when it changes
+    assert not of_type(got, "GLOBAL_POSITION_INT") and not of_type(got, "HOME_POSITION")  # not aided yet
+
+    companion.send(odometry())
+    gpos = companion.wait_for(lambda m: m.get_type() == "GLOBAL_POSITION_INT", within_s=0.5)
+    north_m, east_m, down_m = true_position_ned(emulator)
+    assert (gpos.lat - lat_e7) * 1e-7 == pytest.approx(math.degrees(north_m / EARTH_RADIUS_M), abs=2e-7)
+    assert gpos.alt == pytest.approx(alt_mm - down_m * 1000, abs=REST_JITTER_M * 1000)
+    assert gpos.relative_alt == pytest.approx(0, abs=REST_JITTER_M * 1000)  # at home
+    companion.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+    assert companion.wait_for(ack_for(512)).result == mavlink.MAV_RESULT_ACCEPTED
+    home = companion.wait_for(lambda m: m.get_type() == "HOME_POSITION", within_s=0.5)
+    assert (home.latitude, home.longitude) == pytest.approx((gpos.lat, gpos.lon), abs=1)
+    assert (home.x, home.y, home.z) == pytest.approx((north_m, east_m, down_m), abs=REST_JITTER_M)
+    assert not of_type(companion.pump(0.1), "GPS_GLOBAL_ORIGIN")
+    companion.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+    assert companion.wait_for(lambda m: m.get_type() == "GPS_GLOBAL_ORIGIN", within_s=0.5).latitude == lat_e7
+
+
+def test_arming_denial_goes_out_as_a_critical_status_text(vehicle):
+    _, companion = vehicle
+    companion.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    text = companion.wait_for(lambda m: m.get_type() == "STATUSTEXT", within_s=0.5)
+    assert text.severity == mavlink.MAV_SEVERITY_CRITICAL and "arming denied" in text.text
+
+
+def test_attitude_target_reports_the_offboard_setpoint_in_ned_frd(vehicle):
+    _, companion = vehicle
+    arm_with_vision(companion)
+    assert not of_type(companion.pump(0.3), "ATTITUDE_TARGET")  # not in offboard
+    q_enu = frames.euler_zyx_to_quat(np.radians([4.0, 3.0, 30.0]))
+    q_ned = frames.quat_enu_flu_to_ned_frd(q_enu)
+    setpoint = mavlink.MAVLink_set_attitude_target_message(0, 1, 1, 7, list(q_ned), 0, 0, 0, 0.2)
+    companion.send(setpoint)
+    companion.command(mavlink.MAV_CMD_DO_SET_MODE, 129.0, 6.0, 0.0)
+    target = companion.wait_for(lambda m: m.get_type() == "ATTITUDE_TARGET", within_s=0.5,
+                                keep_sending=lambda: setpoint)
+    assert abs(float(np.dot(target.q, q_ned))) == pytest.approx(1.0, abs=1e-6)
+    assert target.thrust == pytest.approx(0.2)
+    assert of_type(companion.pump(0.3), "VFR_HUD")[-1].throttle == 20
+
+
+def test_scaled_imu_streams_on_request_in_px4_units(vehicle):
+    _, companion = vehicle
+    companion.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SCALED_IMU, 0.0)
+    companion.wait_for(ack_for(511))
+    assert not of_type(companion.pump(0.3), "SCALED_IMU")  # 0 = PX4's default, and it has none on this link
+    companion.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SCALED_IMU, 20_000.0)
+    assert companion.wait_for(ack_for(511)).result == mavlink.MAV_RESULT_ACCEPTED
+    samples = of_type(companion.pump(0.5), "SCALED_IMU")
+    assert len(samples) >= 5
+    assert np.median([m.zacc for m in samples]) == pytest.approx(-1000, abs=50)  # −1 g along FRD z at rest, mG
+    assert samples[-1].temperature == 2000  # cdegC
 
 
 def test_message_interval_sets_disables_and_restores_a_stream(vehicle):
@@ -334,5 +470,6 @@ def test_message_interval_sets_disables_and_restores_a_stream(vehicle):
     companion.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, 0.0)
     companion.wait_for(ack_for(511))
     assert emulator.stream_rates_hz[attitude] == pytest.approx(50.0)
-    companion.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 9999.0, 10_000.0)
-    assert companion.wait_for(ack_for(511)).result == mavlink.MAV_RESULT_UNSUPPORTED
+    for unsettable in (9999.0, mavlink.MAVLINK_MSG_ID_HEARTBEAT):  # PX4 answers FAILED to both
+        companion.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, unsettable, 10_000.0)
+        assert companion.wait_for(ack_for(511)).result == mavlink.MAV_RESULT_FAILED
