@@ -184,7 +184,7 @@ class Companion:
             # can trail the armed state): a vehicle this process did not arm is only ever landed
             return True
         problems = await p.flight.preflight_problems()
-        problems += self._state_problems(self._estimate)
+        problems += self._state_problems(self._estimate) + self._device_faults()
         if problems:
             raise PreflightError(problems)
         self._rest_z_m = float(self._estimate.chi[2])
@@ -206,6 +206,10 @@ class Companion:
         if reason:
             problems.append(f"vehicle not level on the ground ({reason})")
         return problems
+
+    def _device_faults(self) -> list[str]:
+        faults = (safety.device_fault(self.ports.arm.fault), safety.device_fault(self.ports.spool.fault))
+        return [reason for reason in faults if reason]
 
     async def _arm_and_offboard(self) -> None:
         p = self.ports
@@ -316,6 +320,7 @@ class Companion:
         cfg = self.cfg.safety
         imu = tel.imu if tel is not None else None
         checks = (
+            *self._device_faults(),  # first: a lost bus is why its samples then go stale
             safety.pose_check(est.pose_age_s, cfg),
             safety.stale("imu", t_s - imu.t_s if imu is not None else math.inf, cfg.imu_stale_s),
             safety.stale("joints", t_s - joints.t_s if joints is not None else math.inf, cfg.joints_stale_s),

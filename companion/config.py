@@ -367,6 +367,8 @@ class SafetyConfig(Section):
     pose_lost_s: float = spec(0.5, lo=0.01, hi=10.0, basis="ASM", doc="older than this → land (EKF2 stops EV fusion at 400 ms)")
     imu_stale_s: float = spec(0.1, lo=0.005, hi=5.0, basis="ASM")
     joints_stale_s: float = spec(0.1, lo=0.005, hi=5.0, basis="ASM")
+    link_lost_s: float = spec(3.0, lo=1.5, hi=30.0, basis="DER", doc="no autopilot HEARTBEAT (1 Hz) or telemetry for this "
+                              "long: the link counts as lost (3 missed heartbeats; MAVSDK's own heartbeat timeout is 3 s)")
     geofence_min_m: tuple[float, ...] = spec((-3.0, -3.0, -0.1), lo=-1e3, hi=1e3, basis="ASM")
     geofence_max_m: tuple[float, ...] = spec((3.0, 3.0, 3.0), lo=-1e3, hi=1e3, basis="ASM")
     max_tilt_rad: float = spec(0.8, lo=0.05, hi=1.5, basis="ASM")

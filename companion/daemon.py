@@ -6,7 +6,9 @@ on request over the control socket (:mod:`companion.control_socket`). Under syst
 (``Type=notify``) it sends READY=1 once the devices are up and WATCHDOG=1 only while a loop —
 the idle monitor's or the flight's — has completed ticks since the previous kick, so a stalled
 loop stops the kicks and systemd restarts the service. SIGTERM/SIGINT land a flying vehicle,
-then the daemon exits 0 with the flight log closed. A daemon that finds the vehicle armed in the
+then the daemon exits 0 with the flight log closed. A daemon that stops because of a fault (its
+devices cannot be reopened after a flight) exits with that error's non-zero code, so that
+``Restart=on-failure`` starts it again. A daemon that finds the vehicle armed in the
 air (a restart after a crash) takes it over into hold, then lands; it never takes off by itself.
 
 With the ``sim`` backend the simulator runs at wall-clock pace, and every mission gets a fresh
@@ -31,6 +33,7 @@ from .control_socket import serve as serve_socket
 from .errors import AerograspError, ConfigError, DeviceError
 from .flightlog import FlightLog, dumps_json_safe
 from .loop import FixedRateLoop
+from .preflight import link_age_s
 from .sdnotify import Notifier
 from .wiring import open_backend
 
@@ -83,6 +86,7 @@ class Daemon:
         self._rate = (time.monotonic(), 0, float("nan"))  # (wall, ticks, measured Hz)
         self._started = time.monotonic()
         self._runs = 0
+        self._fault: AerograspError | None = None  # what made the daemon stop, when not a signal
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -109,9 +113,10 @@ class Daemon:
                 self.socket_path.unlink()
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)
-        self._say("daemon stopped")
+        exit_code = self._fault.exit_code if self._fault is not None else 0
+        self._say(f"daemon stopped (exit {exit_code}{': ' + str(self._fault) if self._fault else ''})")
         self.notifier.close()
-        return 0
+        return exit_code
 
     def _on_signal(self, name: str) -> None:
         self._say(f"{name}: {'landing, then stopping' if self.flight else 'stopping'}")
@@ -246,7 +251,8 @@ class Daemon:
                 await self._open_idle()
         except AerograspError as exc:
             self._say(f"devices lost after the flight: {exc}")
-            self._stopping.set()  # exit non-zero territory is systemd's: Restart=on-failure
+            self._fault = exc  # run() exits non-zero, so systemd's Restart=on-failure starts it again
+            self._stopping.set()
         finally:
             self._busy_since = None
         self.notifier.status(self._status_line())
@@ -346,7 +352,7 @@ class Daemon:
             stats = self.idle.loop.stats if self.idle else None
         out["loop"] = {**stats.as_dict(), "measured_hz": self._rate[2]} if stats else None
         out["preflight"] = {"problems": self.idle.problems} if self.idle and not flight else None
-        out["devices"] = _devices(ports) if ports else None
+        out["devices"] = _devices(ports, self.cfg) if ports else None
         out["estimator"] = _estimator(flight.companion) if flight else None
         return out
 
@@ -362,9 +368,10 @@ class Daemon:
         print(line, flush=True)  # journald keeps stdout
 
 
-def _devices(p: Ports) -> dict:
+def _devices(p: Ports, cfg: VehicleConfig) -> dict:
     now = p.clock.now_s()
     tel = p.flight.telemetry()
+    link_age = link_age_s(tel, now) if tel else None
     pose, joints, spool = p.pose.latest(), p.arm.latest(), p.spool.latest()
 
     def stats(port) -> dict:
@@ -372,9 +379,10 @@ def _devices(p: Ports) -> dict:
         return {"received": s.received, "dropped": s.dropped, "rejected": s.rejected}
 
     return {
-        "autopilot": {"connected": tel is not None, **({"armed": tel.armed, "mode": tel.flight_mode.value,
-                                                         "in_air": tel.in_air, "battery_v": tel.battery_v,
-                                                         "health_ok": tel.health_ok} if tel else {}), **stats(p.flight)},
+        # a dead link keeps its last sample: connected means fresh within safety.link_lost_s
+        "autopilot": {"connected": link_age is not None and link_age <= cfg.safety.link_lost_s, "age_s": link_age,
+                      **({"armed": tel.armed, "mode": tel.flight_mode.value, "in_air": tel.in_air,
+                          "battery_v": tel.battery_v, "health_ok": tel.health_ok} if tel else {}), **stats(p.flight)},
         "mocap": {"age_s": now - pose.t_s if pose else None, "tracking_valid": pose.tracking_valid if pose else None,
                   **stats(p.pose)},
         "arm": {"age_s": now - joints.t_s if joints else None, **stats(p.arm)},

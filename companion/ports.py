@@ -14,6 +14,9 @@ Shape, chosen so the real devices fit:
   ``send_setpoint`` is async because MAVSDK's calls are.
 * Lifecycle is ``async start()`` / ``async close()``; ``close`` is idempotent and always leaves
   the device safe (motor stopped, torque as configured, stream stopped).
+* A serial device whose thread loses its port says so in ``fault`` (a typed
+  :class:`~companion.types.DeviceFault`, None while healthy) until its driver has reopened and
+  re-configured it; the application turns a fault into a failsafe reason.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 from .types import (
+    DeviceFault,
     JointCommand,
     JointState,
     PoseSample,
@@ -125,6 +129,11 @@ class ArmActuator(Protocol):
     def latest(self) -> JointState | None: ...
 
     @property
+    def fault(self) -> DeviceFault | None:
+        """Set while the bus is lost and being reconnected; None while healthy."""
+        ...
+
+    @property
     def stats(self) -> LinkStats: ...
 
 
@@ -145,6 +154,11 @@ class SpoolMotor(Protocol):
     def stop_motor(self) -> None: ...
 
     def latest(self) -> SpoolState | None: ...
+
+    @property
+    def fault(self) -> DeviceFault | None:
+        """Set while the serial port is lost and being reconnected; None while healthy."""
+        ...
 
     @property
     def stats(self) -> LinkStats: ...

@@ -1,9 +1,10 @@
 """Layer 1 of the safety model: what must hold before arming.
 
 ``parameter_problems`` checks the autopilot parameters that decide what PX4 does when the
-companion, the mocap or the link fails (reference/reliability-targets.md §2). Each problem says
-what is wrong and how to fix it; an empty list means the parameters are fit for indoor offboard
-flight.
+companion, the mocap or the link fails (reference/reliability-targets.md §2). ``link_problems``
+refuses a link whose telemetry has gone stale: the last sample of a dead link still says
+"disarmed, healthy", so only its age tells. Each problem says what is wrong and how to fix it;
+an empty list means the autopilot is fit for indoor offboard flight.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import math
 from typing import Mapping
 
 from .config import VehicleConfig
+from .types import VehicleTelemetry
 
 # COM_OBL_RC_ACT values PX4 documents; only Land and Hold work indoors without RC and GPS.
 _OBL_ACTIONS = {0: "Position", 1: "Altitude", 2: "Stabilized", 3: "Return", 4: "Land", 5: "Hold", 6: "Terminate", 7: "Disarm"}
@@ -48,3 +50,21 @@ def parameter_problems(params: Mapping[str, float], cfg: VehicleConfig) -> list[
     if int(params["SYS_FAILURE_EN"]) != 0:
         problems.append("SYS_FAILURE_EN = 1: failure injection is enabled; set 0 for flight")
     return problems
+
+
+def link_age_s(tel: VehicleTelemetry, now_s: float) -> float:
+    """How long ago the older of the newest attitude sample and the newest HEARTBEAT arrived."""
+    oldest_s = tel.t_s if math.isnan(tel.heartbeat_t_s) else min(tel.t_s, tel.heartbeat_t_s)
+    return now_s - oldest_s
+
+
+def link_problems(tel: VehicleTelemetry | None, now_s: float, cfg: VehicleConfig) -> list[str]:
+    """The link itself: telemetry received, and none of it older than ``safety.link_lost_s``."""
+    limit_s = cfg.safety.link_lost_s
+    if tel is None:
+        return ["autopilot link: no telemetry received; check the cable or port and that PX4 runs MAVLink on it"]
+    age_s = link_age_s(tel, now_s)
+    if not age_s <= limit_s:
+        return [f"autopilot link: stale, nothing from the autopilot for {age_s:.1f} s (limit safety.link_lost_s = "
+                f"{limit_s:g} s); check the cable or port and that PX4 runs"]
+    return []

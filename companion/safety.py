@@ -8,7 +8,8 @@ turns reasons into a reaction with thresholds from :class:`~companion.config.Saf
        └──fault cleared──┘
 
 * HOLD: the companion holds the current position on its estimate (mocap briefly stale, an input
-  late); the mission clock stops, and resumes if the fault clears within ``hold_s``.
+  late, a device's port lost while its driver reconnects); the mission clock stops, and resumes
+  if the fault clears within ``hold_s``.
 * LAND: a controlled descent by the companion while its pose is usable; when the pose itself is
   lost the autopilot's own land mode is asked for (``autopilot_land``), since the companion can
   no longer close the loop.
@@ -26,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import SafetyConfig
+from .types import DeviceFault
 
 
 class Failsafe(enum.Enum):
@@ -84,6 +86,13 @@ def tracking(error_m: float, cfg: SafetyConfig) -> str | None:
     if error_m > cfg.max_position_error_m:
         return f"position error {error_m:.2f} m > {cfg.max_position_error_m:.2f} m"
     return None
+
+
+def device_fault(fault: DeviceFault | None) -> str | None:
+    """A device whose driver lost its port: hold while it reconnects, land if it stays lost."""
+    if fault is None:
+        return None
+    return f"{fault.device} {fault.kind.value}, reconnecting (attempt {fault.reconnect_attempts}; {fault.detail})"
 
 
 def is_severe(reason: str) -> bool:

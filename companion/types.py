@@ -65,7 +65,12 @@ class ImuSample:
 
 @dataclass(frozen=True, slots=True)
 class VehicleTelemetry:
-    """What the autopilot reports, already in ENU/FLU."""
+    """What the autopilot reports, already in ENU/FLU.
+
+    ``t_s`` is when the newest attitude sample was received, ``heartbeat_t_s`` when the newest
+    HEARTBEAT was (companion clock both); NaN where the source has no heartbeat of its own, and
+    ``t_s`` then dates everything. How stale the link is: ``companion.preflight.link_age_s``.
+    """
 
     t_s: float
     armed: bool
@@ -76,6 +81,7 @@ class VehicleTelemetry:
     imu: ImuSample | None = None
     battery_v: float = float("nan")
     health_ok: bool = True
+    heartbeat_t_s: float = float("nan")
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,6 +91,27 @@ class JointState:
     dalpha_rad_s: np.ndarray
     current_a: np.ndarray
     hardware_error: tuple[int, int] = (0, 0)
+
+
+class DeviceFaultKind(enum.Enum):
+    """Why a device's port is out of service while its driver reconnects."""
+
+    PORT_ERROR = "port error"  # the serial port failed under the driver (OSError, SerialException)
+    THREAD_ERROR = "thread error"  # any other exception ended the device thread's cycle
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceFault:
+    """A device whose thread lost its port; the driver is closing, reopening and re-configuring it.
+
+    Decisions use the fault's presence and ``kind``; ``detail`` (the exception) is for people.
+    """
+
+    device: str  # "arm", "spool"
+    kind: DeviceFaultKind
+    since_s: float  # the device's clock when the thread met the error
+    reconnect_attempts: int = 0
+    detail: str = ""
 
 
 @dataclass(frozen=True, slots=True)

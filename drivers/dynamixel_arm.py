@@ -12,6 +12,15 @@ Bus Watchdog stops them (reads would otherwise keep it petted: any instruction r
 the first goal the thread polls the state at ``IDLE_POLL_HZ``. After a silence longer than the
 watchdog period the next cycle re-arms a tripped watchdog (98 := 0, then the setting).
 
+A lost port (an OSError or SerialException: the adapter unplugged, its descriptor gone) or any
+other exception out of a cycle does not end the thread. It logs an event, sets ``fault`` (a
+:class:`DeviceFault`, which the application turns into a failsafe reason; ``latest()`` meanwhile
+ages), closes the port and reopens it with a backoff from ``RECONNECT_FIRST_S`` doubling to
+``RECONNECT_MAX_S``, pings and re-configures both servos (a brown-out resets their RAM: torque,
+watchdog, goals) and resumes, counting ``faults``, ``reconnect_attempts`` and ``reconnects`` in
+``stats.extra``. Goals from before the loss are dropped: the servos come back holding zero
+current (current mode) or their present angle (position mode) until the next ``submit()``.
+
 SDK pitfalls handled [SRC: reference §6]: the port's read timeout is set to 2 ms after opening
 (the SDK polls a non-blocking port in a tight loop, 100 % of a core); timeouts run on the
 monotonic clock (the SDK uses wall time); the latency allowance of the packet timeout follows the
@@ -44,19 +53,18 @@ import math
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import serial
 
 from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, GroupSyncWrite, PacketHandler, PortHandler
 
 from companion.config import HardwareConfig, JointsConfig
 from companion.errors import DeviceError, InputRejected, field_error
 from companion.ports import LinkStats
-from companion.types import JointCommand, JointMode, JointState
+from companion.types import DeviceFault, DeviceFaultKind, JointCommand, JointMode, JointState
 from companion.validation import joint_goal
 
 log = logging.getLogger(__name__)
@@ -101,6 +109,8 @@ REBOOT_ANSWER_TIMEOUT_S = 1.0
 MAX_PLAUSIBLE_SPEED_UNITS = 2048  # twice the Velocity Limit range: beyond is a corrupt reply
 MAX_PWM_UNITS = 885  # SRC: PWM Limit range
 MAX_MULTI_TURN_COUNTS = 256 * 4096  # SRC: ±256 turns in extended position mode
+RECONNECT_FIRST_S = 0.05  # a port error that clears at once (a glitch) costs little more than this
+RECONNECT_MAX_S = 1.0  # a re-enumerating USB adapter is back after about a second
 
 
 def _signed(value: int, bits: int) -> int:
@@ -254,14 +264,18 @@ class Xm430Bus:
             raise DeviceError(f"hardware.dynamixel_baud = {self.baud}: not a rate dynamixel_sdk can set "
                               "(its whitelist stops at 4 Mbps)")
         self.port.ser.timeout = SERIAL_READ_TIMEOUT_S
+        self.port.is_using = False  # left set by a transaction an exception cut short: every packet would be "busy"
 
     def close(self) -> None:
         if self.port.is_open:
             try:
                 self.port.ser.flush()  # the last sync write has no reply: let it leave first
-            except (OSError, serial.SerialException):
+            except OSError:  # SerialException too: a port that vanished cannot be flushed
                 pass
-            self.port.closePort()
+            try:
+                self.port.closePort()
+            except OSError:  # ... nor closed cleanly; the next open makes a new one
+                self.port.is_open = False
 
     def _check(self, what: str, dxl_id: int, result: int, error: int) -> None:
         if result != COMM_SUCCESS:
@@ -359,7 +373,9 @@ class DynamixelArm:
                                                           fast_sync_read=hw.dynamixel_fast_sync_read)
         self._watchdog_units = max(1, min(127, round(hw.dynamixel_watchdog_s / WATCHDOG_UNIT_S)))
         self._stats = LinkStats(extra={"cycles": 0, "watchdog_rearms": 0, "discarded_after_failure": 0,
-                                       "hardware_error": {i: 0 for i in self.ids}, "events": collections.deque(maxlen=20)})
+                                       "hardware_error": {i: 0 for i in self.ids}, "events": collections.deque(maxlen=20),
+                                       "faults": 0, "reconnect_attempts": 0, "reconnects": 0})
+        self._fault: DeviceFault | None = None
         self._latest: JointState | None = None
         self._pending: np.ndarray | None = None
         self._commanded = False
@@ -429,6 +445,10 @@ class DynamixelArm:
 
     def latest(self) -> JointState | None:
         return self._latest
+
+    @property
+    def fault(self) -> DeviceFault | None:
+        return self._fault
 
     @property
     def stats(self) -> LinkStats:
@@ -508,6 +528,14 @@ class DynamixelArm:
     # --- the bus thread ---
 
     def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._serve()
+            except Exception as exc:  # the arm's only link to the bus: it must not end silently
+                self._lose_bus(exc)
+                self._reconnect()
+
+    def _serve(self) -> None:
         idle_s = 1.0 / IDLE_POLL_HZ
         while not self._stop.is_set():
             self._wake.wait(timeout=idle_s)
@@ -525,6 +553,36 @@ class DynamixelArm:
                     self._stats.dropped += 1
                     self._discard_next = True
                     self._event(str(exc))
+
+    def _lose_bus(self, exc: Exception) -> None:
+        kind = DeviceFaultKind.PORT_ERROR if isinstance(exc, OSError) else DeviceFaultKind.THREAD_ERROR
+        self._fault = DeviceFault(device="arm", kind=kind, since_s=self._clock(), detail=f"{type(exc).__name__}: {exc}")
+        self._stats.extra["faults"] += 1
+        self._event(f"bus on {self.bus.port_name} lost ({kind.value}: {type(exc).__name__}: {exc}); reconnecting")
+
+    def _reconnect(self) -> None:
+        """Close the port, then reopen and re-configure until it works or the arm is closed."""
+        delay_s = RECONNECT_FIRST_S
+        while not self._stop.wait(delay_s):
+            delay_s = min(2.0 * delay_s, RECONNECT_MAX_S)
+            self._stats.extra["reconnect_attempts"] += 1
+            self._fault = replace(self._fault, reconnect_attempts=self._fault.reconnect_attempts + 1)
+            with self._bus_lock:
+                try:
+                    self.bus.close()
+                    with self._lock:
+                        self._pending = None  # a goal from before the loss is not what the servos should do now
+                    self._commanded = False
+                    self._discard_next = False
+                    self._open_and_configure()
+                except Exception as exc:  # the port is still gone or the servos do not answer yet
+                    self._event(f"reconnect attempt {self._fault.reconnect_attempts}: {type(exc).__name__}: {exc}")
+                    continue
+            self._stats.extra["reconnects"] += 1
+            self._event(f"bus on {self.bus.port_name} back after {self._fault.reconnect_attempts} attempt(s); "
+                        "servos re-configured")
+            self._fault = None
+            return
 
     def _cycle(self, goal: np.ndarray | None) -> None:
         bus = self.bus

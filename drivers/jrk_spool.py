@@ -28,6 +28,15 @@ directions; on a Jrk G2 21v3 that is the only current limit there is) and a max 
 non-zero duty after a stop (or a zero duty) clears latched errors (``B3``) — the application
 has decided to drive again — and the cleared flags are reported.
 
+A lost port (an OSError or SerialException on a read or a write: the adapter unplugged, its
+descriptor gone) or any other exception out of a cycle does not end the thread. It logs an
+event, sets ``fault`` (a :class:`DeviceFault`, which the application turns into a failsafe
+reason; ``latest()`` meanwhile ages), closes the port and reopens it with a backoff from
+``RECONNECT_FIRST_S`` doubling to ``RECONNECT_MAX_S``, checks and writes the settings again (a
+power-cycled Jrk has lost its RAM limits) and resumes, counting ``faults``,
+``reconnect_attempts`` and ``reconnects`` in ``stats.extra``. Meanwhile the Jrk's serial
+timeout has stopped the motor, and it stays stopped until the application commands a duty again.
+
 The encoder and band switch are Linux input devices (``drivers/encoder.py``); without an encoder
 ``spool_angle_rad`` is NaN. ``current_a`` is the Jrk's measured current (a magnitude) with the
 sign of the applied duty. ``close()`` always stops the motor, also when the thread has died.
@@ -41,7 +50,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import serial
@@ -49,7 +58,7 @@ import serial
 from companion.config import HardwareConfig
 from companion.errors import DeviceError, InputRejected
 from companion.ports import LinkStats
-from companion.types import SpoolState
+from companion.types import DeviceFault, DeviceFaultKind, SpoolState
 
 from .encoder import REL_X, EvdevReader
 
@@ -104,6 +113,8 @@ MAX_PLAUSIBLE_CURRENT_MA = 40_000  # ASM
 POLL_HZ = 250.0  # reference §8: the opening routine polls at ≈ 250 Hz
 REPLY_TIMEOUT_S = 0.05  # a 15-byte reply takes 1.3 ms at 115200 baud; the rest is scheduling slack
 START_ATTEMPTS = 3  # start-up reads are retried; a reply lost in the loop is a dropped sample
+RECONNECT_FIRST_S = 0.05  # a port error that clears at once (a glitch) costs little more than this
+RECONNECT_MAX_S = 1.0  # a re-enumerating USB adapter is back after about a second
 
 
 def crc7(data: bytes) -> int:
@@ -225,6 +236,10 @@ def decode_status_block(data: bytes) -> JrkStatus:
 
 # --- blocking transactions --------------------------------------------------------------------
 
+class PortLost(DeviceError):
+    """The serial port itself failed (OSError, SerialException): only closing and reopening helps."""
+
+
 class JrkLink:
     """Commands and replies on the serial port, one transaction at a time (thread-safe)."""
 
@@ -245,7 +260,10 @@ class JrkLink:
     def close(self) -> None:
         with self._lock:
             if self._serial is not None:
-                self._serial.close()
+                try:
+                    self._serial.close()
+                except OSError:  # a port that vanished cannot be closed cleanly; the next open makes a new one
+                    pass
                 self._serial = None
 
     @property
@@ -259,7 +277,10 @@ class JrkLink:
     def query(self, packet: bytes, reply_length: int) -> bytes:
         with self._lock:
             self._write(packet)
-            reply = self._serial.read(reply_length)
+            try:
+                reply = self._serial.read(reply_length)
+            except OSError as exc:  # SerialException too
+                raise PortLost(f"jrk on {self.port_name}: read failed ({exc})") from None
         if len(reply) != reply_length:
             raise DeviceError(f"jrk on {self.port_name}: {len(reply)} of {reply_length} reply bytes to {packet.hex(' ')} "
                               f"(check power, hardware.jrk_baud and hardware.jrk_crc = {self.crc} against 'Enable CRC')")
@@ -267,12 +288,12 @@ class JrkLink:
 
     def _write(self, packet: bytes) -> None:
         if self._serial is None:
-            raise DeviceError(f"jrk on {self.port_name}: port closed")
+            raise PortLost(f"jrk on {self.port_name}: port closed")
         try:
             self._serial.reset_input_buffer()
             self._serial.write(framed(packet, self.crc))
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceError(f"jrk on {self.port_name}: write failed ({exc})") from None
+        except OSError as exc:  # SerialException too
+            raise PortLost(f"jrk on {self.port_name}: write failed ({exc})") from None
 
     def read_u16_variable(self, offset: int) -> int:
         reply = self.query(get_variable(offset, 2), 2)
@@ -303,7 +324,9 @@ class JrkSpool:
         self.link = link if link is not None else JrkLink(port, hw.jrk_baud, hw.jrk_crc)
         self.encoder = EvdevReader(encoder) if encoder else None
         self.band_switch = EvdevReader(band_switch) if band_switch else None
-        self._stats = LinkStats(extra={"cleared_errors": 0, "events": collections.deque(maxlen=20), "encoder": "absent"})
+        self._stats = LinkStats(extra={"cleared_errors": 0, "events": collections.deque(maxlen=20), "encoder": "absent",
+                                       "faults": 0, "reconnect_attempts": 0, "reconnects": 0})
+        self._fault: DeviceFault | None = None
         self._latest: SpoolState | None = None
         self._duty_counts: int | None = None  # None: stopped
         self._clear_before_drive = True
@@ -376,6 +399,10 @@ class JrkSpool:
         return self._latest
 
     @property
+    def fault(self) -> DeviceFault | None:
+        return self._fault
+
+    @property
     def stats(self) -> LinkStats:
         return self._stats
 
@@ -386,6 +413,22 @@ class JrkSpool:
         self._stats.extra["events"].append(text)
 
     def _open_and_configure(self) -> None:
+        self._configure_jrk()
+        for name, device in (("encoder", self.encoder), ("band switch", self.band_switch)):
+            if device is None:
+                continue
+            try:
+                device.open()
+            except DeviceError as exc:
+                self._event(f"{name}: {exc}; running without it")
+        if self.encoder is not None and self.encoder.is_open:
+            self.encoder.poll()
+            self._count0 = self.encoder.rel_total(REL_X)
+            self._stats.extra["encoder"] = "present"
+        self._poll()
+
+    def _configure_jrk(self) -> None:
+        """Open the port, check the Jrk's settings and write its RAM limits (at start and on a reconnect)."""
         link, hw = self.link, self.hw
         link.open()
         link.send(stop_motor())
@@ -414,18 +457,6 @@ class JrkSpool:
                 raise DeviceError(f"jrk RAM setting at {offset:#x} did not read back {value} (forward and reverse)")
         self._stats.extra.update(max_duty=max_duty, soft_current_limit_ma=limit_ma, vin_at_start_v=vin_v)
         self._clear_errors()
-        for name, device in (("encoder", self.encoder), ("band switch", self.band_switch)):
-            if device is None:
-                continue
-            try:
-                device.open()
-            except DeviceError as exc:
-                self._event(f"{name}: {exc}; running without it")
-        if self.encoder is not None and self.encoder.is_open:
-            self.encoder.poll()
-            self._count0 = self.encoder.rel_total(REL_X)
-            self._stats.extra["encoder"] = "present"
-        self._poll()
 
     def _clear_errors(self) -> None:
         flags = self.link.read_u16_variable(VAR_ERROR_FLAGS_HALTING)
@@ -436,21 +467,60 @@ class JrkSpool:
     # --- the thread ---
 
     def _run(self) -> None:
-        period_s = 1.0 / POLL_HZ
         try:
             while not self._stop.is_set():
-                self._wake.wait(timeout=period_s)
-                self._wake.clear()
-                if self._stop.is_set():
-                    break
                 try:
-                    self._command()
-                    self._poll()
-                except DeviceError as exc:
-                    self._stats.dropped += 1
-                    self._event(str(exc))
+                    self._serve()
+                except Exception as exc:  # PortLost, or anything unexpected: the thread must not end silently
+                    self._lose_port(exc)
+                    self._reconnect()
         finally:
             self._send_stop()
+
+    def _serve(self) -> None:
+        period_s = 1.0 / POLL_HZ
+        while not self._stop.is_set():
+            self._wake.wait(timeout=period_s)
+            self._wake.clear()
+            if self._stop.is_set():
+                break
+            try:
+                self._command()
+                self._poll()
+            except PortLost:
+                raise
+            except DeviceError as exc:  # a reply lost or garbled: a dropped sample
+                self._stats.dropped += 1
+                self._event(str(exc))
+
+    def _lose_port(self, exc: Exception) -> None:
+        kind = DeviceFaultKind.PORT_ERROR if isinstance(exc, (PortLost, OSError)) else DeviceFaultKind.THREAD_ERROR
+        self._fault = DeviceFault(device="spool", kind=kind, since_s=self._clock(), detail=f"{type(exc).__name__}: {exc}")
+        self._stats.extra["faults"] += 1
+        self._event(f"port {self.link.port_name} lost ({kind.value}: {type(exc).__name__}: {exc}); reconnecting")
+
+    def _reconnect(self) -> None:
+        """Close the port, then reopen and re-configure the Jrk until it works or the spool is closed."""
+        delay_s = RECONNECT_FIRST_S
+        while not self._stop.wait(delay_s):
+            delay_s = min(2.0 * delay_s, RECONNECT_MAX_S)
+            self._stats.extra["reconnect_attempts"] += 1
+            self._fault = replace(self._fault, reconnect_attempts=self._fault.reconnect_attempts + 1)
+            try:
+                self.link.close()
+                with self._lock:
+                    self._duty_counts = None  # no motion after a reconnect until the application commands it
+                self._clear_before_drive = True
+                self._configure_jrk()
+                self._poll()
+            except Exception as exc:  # the port is still gone or the Jrk does not answer yet
+                self._event(f"reconnect attempt {self._fault.reconnect_attempts}: {type(exc).__name__}: {exc}")
+                continue
+            self._stats.extra["reconnects"] += 1
+            self._event(f"port {self.link.port_name} back after {self._fault.reconnect_attempts} attempt(s); "
+                        "Jrk re-configured")
+            self._fault = None
+            return
 
     def _command(self) -> None:
         with self._lock:

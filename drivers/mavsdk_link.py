@@ -19,14 +19,22 @@ examples show: there is no ``System()`` and no ``mavsdk_server``. How this modul
   - Setpoints and mocap are called directly: the C call queues the message and returns, so a
     thread hop per call would buy nothing (benchmarks/link_rates.py compares the two).
   - Telemetry arrives as callbacks on MAVSDK's thread, which store the newest sample. It keeps
-    flowing while the event loop is stalled.
+    flowing while the event loop is stalled. Each sample is stamped on arrival with the injected
+    clock, the attitude in ``t_s`` and the HEARTBEAT (MAVSDK reports the armed state once per
+    HEARTBEAT) in ``heartbeat_t_s``: a dead link leaves its last sample in place, and only its
+    age shows that it is dead.
 * **Frames**: PX4 speaks NED/FRD. The conversion happens here, at the boundary, and only through
   ``companion.frames``; everything this link hands out is ENU/FLU.
 
-**Preflight.** The parameters are read in one PARAM_REQUEST_LIST and judged by
-``companion.preflight.parameter_problems``, the rules every flight link shares. This link adds
-what only the real autopilot can tell: its health report (calibration, its own pre-arm checks,
-which need the mocap already flowing) and, in ``torque`` mode, its version. Output modes:
+**Preflight.** First the link itself (``companion.preflight.link_problems``): telemetry older
+than ``safety.link_lost_s`` is a lost link, and nothing else is asked of it. Then the parameters,
+read in one PARAM_REQUEST_LIST and judged by ``companion.preflight.parameter_problems``, the
+rules every flight link shares. A read that passes stands for this link session, so that a full
+parameter list does not cross the link every second; they are read again after a link loss (the
+autopilot may come back rebooted or reconfigured), before every arming, and while they have
+problems (so that a fix shows). This link adds what only the real autopilot can tell: its health
+report (calibration, its own pre-arm checks, which need the mocap already flowing) and, in
+``torque`` mode, its version. Output modes:
 ``attitude`` (SET_ATTITUDE_TARGET) works with every PX4 release that has offboard attitude
 control; ``torque`` (SET_ACTUATOR_CONTROL_TARGET group 0) only up to PX4 1.13, because control
 allocation replaced the mixers in 1.14. ``arm`` refuses with PreflightError while any problem
@@ -86,7 +94,7 @@ from companion import frames
 from companion.config import VehicleConfig
 from companion.errors import DeviceError, InputRejected, PreflightError, field_error
 from companion.ports import Clock, LinkStats
-from companion.preflight import parameter_problems
+from companion.preflight import link_problems, parameter_problems
 from companion.types import (
     ActuatorSetpoint,
     AttitudeSetpoint,
@@ -254,14 +262,17 @@ class MavsdkLink:
         self._closed = False
         self._setpoint_sent = False
         self._offboard_active = False
+        self._params_passed = False  # read on this link session and fit to fly
         self._last_mocap_s = -math.inf
         self._last_mocap_pose_t_s = -math.inf
         # newest telemetry, written by MAVSDK's callback thread
         self._attitude: tuple[float, np.ndarray] | None = None
         self._rates_flu = np.zeros(3)
         self._armed: bool | None = None
+        self._heartbeat_t_s = math.nan
         self._mode: FlightMode | None = None
         self._in_air = False
+        self._commanded = False  # this link sent the vehicle a command (arm, mode, kill)
         self._imu: ImuSample | None = None
         self._battery_v = math.nan
         self._health = None
@@ -316,10 +327,13 @@ class MavsdkLink:
         if self._guard is not None:
             self._guard.stop()
         if self._executor is not None:
-            # leave the vehicle safe: stop the stream (unless the guard already has), land or disarm
+            # leave the vehicle safe: stop the stream (unless the guard already has), land or disarm.
+            # Only a link that commanded the vehicle does so: a link that only watched (the daemon's
+            # idle monitor) must not interrupt what the autopilot is flying, and a landing already
+            # under way is left alone.
             if self._offboard_active and not self._guard.tripped:
                 await self._close_step("stop offboard", self._offboard.stop)
-            if self._armed:
+            if self._armed and self._commanded and self._mode is not FlightMode.LAND:
                 await self._close_step("land" if self._in_air else "disarm",
                                        self._action.land if self._in_air else self._action.disarm)
             self._executor.shutdown(wait=True)
@@ -338,16 +352,17 @@ class MavsdkLink:
 
     async def preflight_problems(self) -> list[str]:
         self._require_started()
-        params = await self._read_params()
-        if params:
-            problems = parameter_problems(params, self.cfg)
-        else:
-            problems = [f"parameters: none received from the autopilot on {self.url}; check the link and retry"]
+        problems = link_problems(await self._wait_for(self.telemetry), self._clock.now_s(), self.cfg)
+        if problems:
+            self._params_passed = False
+            return problems
+        problems = await self._parameter_problems()
         problems += await self._health_problems()
         problems += await self._output_mode_problems()
         return problems
 
     async def arm(self) -> None:
+        self._params_passed = False  # the arming decision reads them afresh
         problems = await self.preflight_problems()
         if problems:
             raise PreflightError(problems)
@@ -455,7 +470,7 @@ class MavsdkLink:
                                        and health.is_local_position_ok)
         return VehicleTelemetry(t_s=t_s, armed=armed, flight_mode=mode, in_air=self._in_air, q_wxyz=q_wxyz,
                                 rates_flu_rad_s=self._rates_flu, imu=self._imu, battery_v=self._battery_v,
-                                health_ok=health_ok)
+                                health_ok=health_ok, heartbeat_t_s=self._heartbeat_t_s)
 
     @property
     def stats(self) -> LinkStats:
@@ -505,6 +520,8 @@ class MavsdkLink:
                                   accel_flu_m_s2=frames.frd_to_flu(sample[:3]))
 
     def _on_armed(self, armed, _user_data) -> None:
+        # MAVSDK calls this once per HEARTBEAT, changed or not: it dates the heartbeat
+        self._heartbeat_t_s = self._clock.now_s()
         self._armed = bool(armed)
 
     def _on_mode(self, mode, _user_data) -> None:
@@ -532,6 +549,7 @@ class MavsdkLink:
         return await asyncio.get_running_loop().run_in_executor(self._executor, call, *args)
 
     async def _command(self, what: str, call: Callable[[], object]) -> None:
+        self._commanded = True
         try:
             await self._run(call)
         except MavsdkError as exc:
@@ -544,6 +562,17 @@ class MavsdkLink:
             self._offboard.stop()
         except MavsdkError:
             self._action.hold()
+
+    async def _parameter_problems(self) -> list[str]:
+        if self._params_passed:
+            return []
+        params = await self._read_params()
+        if params:
+            problems = parameter_problems(params, self.cfg)
+        else:
+            problems = [f"parameters: none received from the autopilot on {self.url}; check the link and retry"]
+        self._params_passed = not problems
+        return problems
 
     async def _read_params(self) -> dict[str, float]:
         everything = await self._run(self._param.get_all_params)

@@ -23,6 +23,7 @@ import numpy as np
 from companion.errors import DeviceError, InputRejected, PreflightError, field_error
 from companion.ports import LinkStats
 from companion.types import (
+    DeviceFault,
     FlightMode,
     JointCommand,
     JointMode,
@@ -211,6 +212,10 @@ class SimArm:
         return self._world.joint_state() if self._running else None
 
     @property
+    def fault(self) -> DeviceFault | None:
+        return None  # an in-process arm has no port to lose
+
+    @property
     def stats(self) -> LinkStats:
         return self._stats
 
@@ -244,6 +249,10 @@ class SimSpool:
 
     def latest(self) -> SpoolState | None:
         return self._world.spool_state() if self._running else None
+
+    @property
+    def fault(self) -> DeviceFault | None:
+        return None  # an in-process spool has no port to lose
 
     @property
     def stats(self) -> LinkStats:

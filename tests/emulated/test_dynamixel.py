@@ -14,7 +14,7 @@ from dynamixel_sdk import GroupBulkRead
 
 from companion.config import load_vehicle, with_changes
 from companion.errors import DeviceError
-from companion.types import JointCommand, JointMode
+from companion.types import DeviceFaultKind, JointCommand, JointMode
 from drivers.dynamixel_arm import DynamixelArm, Xm430Bus
 from sim.emulators import dynamixel as emu
 from sim.emulators.dynamixel import DynamixelEmulator, Xm430ArmModel, instruction_packet
@@ -265,6 +265,51 @@ def test_corrupt_packets_on_the_wire_are_rejected():
         assert line.read(14) == emu.status_packet(1, 0, bytes([0x06, 0x04, 46]))
         assert e.servo(1).peek("led") == 0
         assert e.rejected.get("crc") == 1
+
+
+# --- a lost port --------------------------------------------------------------------------------
+
+# what pyserial raises when the USB adapter is pulled out in the middle of a read
+UNPLUGGED = "device reports readiness to read but returned no data (device disconnected or multiple access on port?)"
+
+
+def test_a_lost_port_is_an_event_a_fault_and_a_reconnect_that_reconfigures_the_servos():
+    """The adapter is pulled mid-read and stays gone for two reopening attempts; meanwhile both
+    servos brown out (their RAM back to defaults: torque and watchdog off)."""
+    async def main():
+        async with emulated_arm() as (arm, e, model):
+            await hold(arm, current(0.3, 0.0), 0.05)
+            assert arm.fault is None
+            port = arm.bus.port
+            reopen, refused = port.setupPort, []
+
+            def unplugged_read(length):
+                raise serial.SerialException(UNPLUGGED)
+
+            def still_unplugged(cflag_baud):
+                if len(refused) < 2:
+                    refused.append(cflag_baud)
+                    raise serial.SerialException(f"[Errno 2] could not open port {e.port_path}: No such file or directory")
+                return reopen(cflag_baud)
+
+            port.ser.read, port.setupPort = unplugged_read, still_unplugged
+            await hold_until(arm, current(0.3, 0.0), lambda: arm.fault is not None)
+            fault = arm.fault
+            assert (fault.device, fault.kind) == ("arm", DeviceFaultKind.PORT_ERROR) and UNPLUGGED in fault.detail
+            stamp = arm.latest().t_s
+            for dxl_id in (1, 2):
+                e.servo(dxl_id).reset_ram()
+            await hold_until(arm, current(0.3, 0.0), lambda: arm.fault is None, limit_s=5.0)
+            extra = arm.stats.extra
+            assert len(refused) == 2 and extra["reconnect_attempts"] >= 3
+            assert (extra["faults"], extra["reconnects"]) == (1, 1)
+            assert any("lost" in text and UNPLUGGED in text for text in extra["events"])
+            for dxl_id in (1, 2):  # configured again, as at start
+                s = e.servo(dxl_id)
+                assert s.torque_on and s.peek("bus_watchdog") == 5 and s.peek("operating_mode") == 0
+            await hold_until(arm, current(0.3, 0.0), lambda: model.goal[0] == pytest.approx(0.3, abs=0.003))
+            assert arm.latest().t_s > stamp  # readings resumed
+    asyncio.run(main())
 
 
 # --- the contract -------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ import serial
 from companion.config import load_vehicle, with_changes
 from companion.errors import DeviceError
 from companion.release import OpeningOutcome, OpeningRoutine
+from companion.types import DeviceFaultKind
 from drivers import jrk_spool as jrk
 from drivers.jrk_spool import JrkSpool
 from sim.emulators.jrk import JrkG2Emulator, SpoolBench
@@ -232,6 +233,53 @@ def test_a_band_that_does_not_snap_is_backed_off_over_the_wire():
             assert routine.outcome is OpeningOutcome.JAMMED and routine.report.attempts == 2, routine.report
             assert float(bench.spool.line_tension_n) < 1.0  # unloaded, though the gearbox holds whatever is left
             await drive_until(spool, None, lambda: bench.duty == 0.0)
+    asyncio.run(main())
+
+
+# --- a lost port -----------------------------------------------------------------------------
+
+# what pyserial raises when the USB adapter is pulled out in the middle of a read
+UNPLUGGED = "device reports readiness to read but returned no data (device disconnected or multiple access on port?)"
+
+
+def test_a_lost_port_is_an_event_a_fault_and_a_reconnect_that_rewrites_the_settings():
+    """The adapter is pulled mid-read while the spool winds and stays gone for one reopening
+    attempt; meanwhile the Jrk power-cycles (its RAM limits back to the EEPROM's)."""
+    async def main():
+        async with emulated_spool() as (spool, e, bench):
+            await drive_until(spool, 0.5, lambda: bench.duty == pytest.approx(0.5))
+            assert spool.fault is None
+            link = spool.link
+            reopen, refused = link.open, []
+
+            def unplugged_read(length):
+                raise serial.SerialException(UNPLUGGED)
+
+            def still_unplugged():
+                if not refused:
+                    refused.append(link.port_name)
+                    raise DeviceError(f"jrk = {link.port_name!r}: cannot open ([Errno 2] No such file or directory)")
+                reopen()
+
+            link._serial.read, link.open = unplugged_read, still_unplugged
+            await drive_until(spool, 0.5, lambda: spool.fault is not None)
+            fault = spool.fault
+            assert (fault.device, fault.kind) == ("spool", DeviceFaultKind.PORT_ERROR) and UNPLUGGED in fault.detail
+            stamp = spool.latest().t_s
+            e.ram[:] = e.settings
+            deadline = time.monotonic() + 5.0
+            while spool.fault is not None:  # nothing commanded meanwhile
+                assert time.monotonic() < deadline, "no reconnect within 5 s"
+                await asyncio.sleep(0.01)
+            assert e.ram_u16(0x72) == e.ram_u16(0x74) == 350 and e.ram_u16(0x68) == int(600 * 6.0 / 7.4)
+            extra = spool.stats.extra
+            assert len(refused) == 1 and extra["reconnect_attempts"] >= 2
+            assert (extra["faults"], extra["reconnects"]) == (1, 1)
+            assert any("lost" in text and UNPLUGGED in text for text in extra["events"])
+            await asyncio.sleep(0.1)
+            assert bench.duty == 0.0  # the duty from before the loss is not resumed on its own
+            assert spool.latest().t_s > stamp  # readings resumed
+            await drive_until(spool, 0.5, lambda: bench.duty == pytest.approx(0.5))
     asyncio.run(main())
 
 

@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import dataclasses
 import math
+import re
 import socket
 import time
 
@@ -22,9 +23,10 @@ from companion import frames
 from companion.config import load_vehicle, with_changes
 from companion.control import make_controller
 from companion.control.allocation import to_attitude_setpoint
-from companion.errors import ConfigError, DeviceError
+from companion.errors import ConfigError, DeviceError, PreflightError
 from companion.estimation import StateEstimator
 from companion.loop import WallClock
+from companion.preflight import link_age_s
 from companion.types import ActuatorSetpoint, AttitudeSetpoint, FlightMode, JointMode, PoseSample
 from drivers.mavsdk_link import MavsdkLink, check_url, pose_covariance
 from sim.emulators.px4 import DEFAULT_PX4_VERSION, Px4Emulator
@@ -110,10 +112,14 @@ def test_connection_urls_are_checked_before_connecting():
             check_url(bad)
 
 
-def test_udpin_url_listens_for_the_vehicle():
+def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+        return probe.getsockname()[1]
+
+
+def test_udpin_url_listens_for_the_vehicle():
+    port = free_udp_port()
 
     async def scenario():
         async with emulated(companion_port=port) as (h, emulator, _):
@@ -243,6 +249,53 @@ def test_telemetry_arrives_in_enu_flu():
             assert np.all(np.abs(np.median([t.imu.gyro_flu_rad_s for t in samples], axis=0)) < 0.05)
             assert tel.battery_v > 10.0 and tel.health_ok and not tel.in_air
             assert tel.flight_mode is FlightMode.POSITION
+
+    run(scenario())
+
+
+def test_a_dead_link_goes_stale_refuses_preflight_and_the_parameters_are_read_again_when_it_is_back():
+    """The autopilot falls silent while the companion is idle (its last sample still says
+    disarmed and healthy), then comes back reconfigured on the same port, as a rebooted PX4 would."""
+    base = vehicle_config()
+    cfg = with_changes(base, safety=with_changes(base.safety, link_lost_s=2.0))
+    limit_s = cfg.safety.link_lost_s
+    port = free_udp_port()
+
+    async def scenario():
+        world, clock = SimWorld(cfg, Scene(), seed=3), WallClock()
+        first = Px4Emulator(world, companion_port=port).start()
+        link = MavsdkLink(cfg, clock, first.url)
+        h = LinkUnderTest(link=link, pose=lambda: world_pose(world, first.world_lock, clock), advance=asyncio.sleep,
+                          hover_thrust_norm=cfg.control.hover_thrust_norm)
+        try:
+            await started(h)
+            await keep_streaming(h, 1.0)  # the mocap the autopilot's own pre-arm checks want
+            tel = link.telemetry()
+            assert clock.now_s() - tel.t_s < 0.5 and clock.now_s() - tel.heartbeat_t_s < 1.5  # stamped on arrival
+            assert await link.preflight_problems() == []
+            first.close()
+            died_s = clock.now_s()
+            while link_age_s(link.telemetry(), clock.now_s()) <= limit_s:
+                assert clock.now_s() - died_s < limit_s + 5.0, "the dead link never went stale"
+                await keep_streaming(h, 0.1)
+            assert not link.telemetry().armed and link.telemetry().health_ok  # only the age tells
+            problems = await link.preflight_problems()
+            assert len(problems) == 1 and "autopilot link: stale" in problems[0], problems
+            assert f"limit safety.link_lost_s = {limit_s:g} s" in problems[0]
+            assert float(re.search(r"for (\d+\.\d) s", problems[0]).group(1)) >= limit_s
+            with pytest.raises(PreflightError, match="autopilot link: stale"):
+                await link.arm()
+
+            world.commander.params["SYS_FAILURE_EN"] = 1  # it comes back with failure injection on
+            with Px4Emulator(world, companion_port=port, world_lock=first.world_lock):
+                await wait_for(h, lambda tel: link_age_s(tel, clock.now_s()) < 1.5, within_s=5.0)
+                await keep_streaming(h, 1.0)
+                problems = await link.preflight_problems()
+                assert "SYS_FAILURE_EN = 1: failure injection is enabled; set 0 for flight" in problems, problems
+                assert not [p for p in problems if p.startswith("autopilot link")]
+        finally:
+            await link.close()
+            first.close()
 
     run(scenario())
 
