@@ -35,7 +35,7 @@ from .ports import ArmActuator, Clock, FlightLink, PoseSource, SpoolMotor
 from .release import OpeningRoutine
 from .report import rms_per_dof
 from .safety import Failsafe, FailsafeMachine
-from .types import AttitudeSetpoint, OutputMode, Reference, StateEstimate
+from .types import AttitudeSetpoint, FlightMode, OutputMode, Reference, StateEstimate
 
 MOCAP_FORWARD_HZ = 50.0  # ODOMETRY to PX4 at 30–50 Hz [SRC: reference/mavlink-px4.md]
 FIRST_SAMPLES_TIMEOUT_S = 5.0
@@ -139,14 +139,21 @@ class Companion:
             takeover = await self._preflight()
             if takeover:
                 # a vehicle this process did not launch: the autopilot holds it, then lands it on
-                # its own estimate; the companion never arms, never enters offboard
-                self._event("takeover", {"why": "vehicle already armed in the air: hold, then land"})
+                # its own estimate; the companion never arms, never enters offboard, and never
+                # interrupts a landing the autopilot is already flying (a HOLD there would stop the
+                # descent and climb back to where the hold began)
+                mode = p.flight.telemetry().flight_mode
                 self._rest_z_m = 0.0 if math.isnan(self._rest_z_m) else self._rest_z_m
                 self.failsafe.land_now(p.clock.now_s(), "takeover after restart")
                 self._outcome = "takeover: landed"
-                await p.flight.hold()
                 self._autopilot_landing = True
-                self._takeover_land_s = p.clock.now_s() + self.cfg.safety.hold_s
+                if mode is FlightMode.LAND:
+                    why, self._takeover_land_s = "the autopilot is already landing: watch it down", math.inf
+                else:
+                    if mode is not FlightMode.HOLD:
+                        await p.flight.hold()
+                    why, self._takeover_land_s = "vehicle armed in the air: hold, then land", p.clock.now_s() + self.cfg.safety.hold_s
+                self._event("takeover", {"why": why, "autopilot_mode": mode.value if mode is not None else None})
             else:
                 self.sequencer = MissionSequencer(self.mission, self._estimate.chi, vehicle=self.cfg)
                 await self._arm_and_offboard()

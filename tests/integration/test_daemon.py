@@ -153,18 +153,35 @@ def test_cli_without_daemon_says_so_in_one_line(tmp_path):
     assert out.stderr.count("\n") == 1 and "no daemon running" in out.stderr
 
 
-def test_restart_with_vehicle_in_the_air_takes_over_into_hold_then_lands_never_climbs():
+def largest_rise_m(heights) -> float:
+    """The most the vehicle rose above the lowest height it had reached before."""
+    h = np.asarray(heights, dtype=float)
+    return float(np.max(h - np.minimum.accumulate(h))) if h.size else 0.0
+
+
+def takeover_in_sim(mode: FlightMode, height_m: float = 1.0):
+    """A restarted companion finding the simulated vehicle armed in the air in ``mode``: the
+    result, the true heights tick by tick and the commands it sent the autopilot."""
     cfg = load_vehicle()
     mission = load_mission(HOVER, vehicle=cfg)
     from sim.plant import Scene
     from sim.world import SimWorld
 
     base = scene_for(mission)
-    world = SimWorld(cfg, Scene(start_pos_enu_m=(0.0, 0.0, 1.0), start_yaw_rad=base.start_yaw_rad,
+    world = SimWorld(cfg, Scene(start_pos_enu_m=(0.0, 0.0, height_m), start_yaw_rad=base.start_yaw_rad,
                                 start_alpha_rad=base.start_alpha_rad), seed=3)
     world.commander.armed, world.commander.took_off = True, True
-    world.commander.set_mode(FlightMode.HOLD)  # PX4's offboard-loss action after the daemon died
+    world.commander.set_mode(mode)
     backend = sim_backend(cfg, mission, seed=3, world=world)
+    sent = []
+    for command in ("hold", "land", "arm", "start_offboard"):
+        original_command = getattr(backend.ports.flight, command)
+
+        async def recorded(command=command, original_command=original_command):
+            sent.append(command)
+            await original_command()
+
+        setattr(backend.ports.flight, command, recorded)
     companion = Companion(cfg, None, backend.ports, truth=backend.truth)
     heights = []
     original = companion._record
@@ -174,13 +191,25 @@ def test_restart_with_vehicle_in_the_air_takes_over_into_hold_then_lands_never_c
         original(t_s, est, *rest)
 
     companion._record = record
-    result = asyncio.run(companion.run())
+    return asyncio.run(companion.run()), heights, sent, world
+
+
+def test_a_takeover_never_interrupts_a_landing_the_autopilot_flies():
+    result, heights, sent, world = takeover_in_sim(FlightMode.LAND, height_m=0.5)
+    assert sent == []  # no HOLD, no LAND: the autopilot's own landing goes on
+    assert result.outcome == "takeover: landed" and not world.commander.armed
+    assert largest_rise_m(heights) <= 0.02
+
+
+def test_restart_with_vehicle_in_the_air_takes_over_into_hold_then_lands_never_climbs():
+    result, heights, sent, world = takeover_in_sim(FlightMode.HOLD)  # PX4's offboard-loss action after the daemon died
     kinds = [k for _, k, _ in result.events]
     assert kinds[0] == "takeover" and "armed" not in kinds and "offboard" not in kinds
+    assert sent == ["land"]  # already holding: no second HOLD, then LAND after safety.hold_s
     assert result.outcome == "takeover: landed" and not world.commander.armed
     assert max(heights) < 1.0 + 0.05  # never climbs: no second take-off
     assert heights[-1] < 0.4
-    assert np.all(np.diff(heights[::50]) < 0.02)
+    assert largest_rise_m(heights) <= 0.02
 
 
 def test_sigkill_then_restart_in_the_air_takes_over_into_hold_then_land_never_climbs(tmp_path):
@@ -201,11 +230,13 @@ def test_sigkill_then_restart_in_the_air_takes_over_into_hold_then_land_never_cl
         args = ("--backend", "hardware", "--config", str(vehicle), "--mavlink", e["mavlink"], "--natnet", natnet,
                 "--dynamixel", e["dynamixel"], "--jrk", e["jrk"])
         first = Served(tmp_path, args, name="first")
-        first.ready()
-        assert first.call(cmd="start", mission=str(HOVER))["ok"]
-        first.in_air()
-        first.proc.kill()  # SIGKILL: no landing, no goodbye
-        first.proc.wait(timeout=10)
+        try:
+            first.ready()
+            assert first.call(cmd="start", mission=str(HOVER))["ok"]
+            first.in_air()
+        finally:
+            first.proc.kill()  # SIGKILL: no landing, no goodbye (and no daemon left behind by a failure)
+            first.proc.wait(timeout=10)
         second = Served(tmp_path, args, name="second")
         try:
             heights = []
@@ -226,6 +257,7 @@ def test_sigkill_then_restart_in_the_air_takes_over_into_hold_then_land_never_cl
             assert kinds[0] == "takeover" and "armed" not in kinds and "offboard" not in kinds, kinds
             assert kinds[-1] == "disarmed", kinds
             assert max(heights) < heights[0] + 0.05  # never climbs: no second take-off
+            assert largest_rise_m(heights) <= 0.02  # nor after it has begun to descend
             assert heights[-1] < 0.45
         finally:
             second.stop()
