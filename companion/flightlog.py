@@ -14,7 +14,8 @@ Foxglove and PlotJuggler open the file as it is. Channels (topics), one message 
 Crash safety: an MCAP writer keeps its chunk in memory until the chunk is full, so a process
 killed with the default 1 MiB chunks and no flush leaves an empty file. This writer uses small
 chunks and ``flush()``es at least every ``flush_interval_s`` of wall time and on every event, and
-fsyncs on events and every ``fsync_interval_s``; a killed process loses at most the last interval.
+fsyncs (in a thread of its own, never in the control loop) after events and every
+``fsync_interval_s``; a killed process loses at most the last interval.
 A file whose writer never closed has no footer: :func:`read_log` streams it and stops cleanly at
 the truncated tail, returning every message up to the last flush (``FlightRecord.truncated``); a
 damaged record stops it the same way. ``FlightRecord.truncation`` says which, and at which byte.
@@ -32,6 +33,7 @@ import json
 import math
 import os
 import struct
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -139,6 +141,40 @@ def _json_schema(message: Mapping[str, Any]) -> dict[str, Any]:
 
 # --- the writer ------------------------------------------------------------------------------------
 
+class _BackgroundFsync:
+    """fsyncs one file in its own thread when asked, so that a disk that takes tens of
+    milliseconds to sync never stalls the control loop that logs an event."""
+
+    def __init__(self, fd: int, name: str):
+        self._fd = fd
+        self._wanted = threading.Event()
+        self._stopping = False
+        self.syncs = 0
+        self.errors: list[str] = []
+        self._thread = threading.Thread(target=self._run, name=f"fsync {name}", daemon=True)
+        self._thread.start()
+
+    def request(self) -> None:
+        self._wanted.set()
+
+    def _run(self) -> None:
+        while True:
+            self._wanted.wait()
+            self._wanted.clear()
+            if self._stopping:
+                return
+            try:
+                os.fsync(self._fd)
+                self.syncs += 1
+            except OSError as exc:
+                self.errors.append(str(exc))
+
+    def stop(self) -> None:
+        self._stopping = True
+        self._wanted.set()
+        self._thread.join()
+
+
 class FlightLog:
     """Write one run's MCAP log. ``close()`` is idempotent; use it as a context manager.
 
@@ -162,6 +198,7 @@ class FlightLog:
         self._clock = wall_clock
         self._flush_interval_s, self._fsync_interval_s = flush_interval_s, fsync_interval_s
         self._last_flush = self._last_fsync = wall_clock()
+        self._fsync = _BackgroundFsync(self._file.fileno(), self.path.name)
         self._closed = False
         self.ticks_written = 0
         self.ticks_flushed = 0  # ticks on disk (as far as the OS is concerned) at the last flush
@@ -235,7 +272,7 @@ class FlightLog:
         self._maybe_flush()
 
     def write_event(self, t_s: float, kind: str, detail: Mapping[str, Any] | None = None) -> None:
-        """An event is a state transition: it is flushed and fsynced at once."""
+        """An event is a state transition: it is flushed to the OS at once and fsynced in the background."""
         self._check_open()
         self._write(EVENTS_CHANNEL, t_s, {"kind": kind, "detail": dict(detail or {})})
         self.flush(fsync=True)
@@ -252,21 +289,28 @@ class FlightLog:
             self.flush(fsync=now - self._last_fsync >= self._fsync_interval_s)
 
     def flush(self, fsync: bool = False) -> None:
-        """Finish the chunk in progress and hand it to the OS (and to the disk with ``fsync``)."""
+        """Finish the chunk in progress and hand it to the OS; with ``fsync``, ask the background
+        thread to take it to the disk (a killed process loses nothing the OS has; only a power cut
+        can lose what was not yet synced)."""
         self._check_open()
         self._writer.flush()
         now = self._clock()
         self._last_flush = now
         self.ticks_flushed = self.ticks_written
         if fsync:
-            os.fsync(self._file.fileno())
+            self._fsync.request()
             self._last_fsync = now
+
+    @property
+    def fsync_stats(self) -> dict[str, Any]:
+        return {"syncs": self._fsync.syncs, "errors": list(self._fsync.errors)}
 
     def close(self) -> None:
         """Write the summary and footer, fsync and close; a second call does nothing."""
         if self._closed:
             return
         self._closed = True
+        self._fsync.stop()
         try:
             self._writer.finish()
             self._file.flush()

@@ -149,6 +149,35 @@ def test_an_event_is_on_disk_as_soon_as_it_is_written(tmp_path):
     log.close()
 
 
+def test_an_event_is_fsynced_outside_the_thread_that_logs_it(tmp_path, monkeypatch):
+    """A slow disk must not stall the control loop: the event reaches the OS at once (above) and
+    the disk from the log's own fsync thread."""
+    import os
+    import threading
+    import time
+
+    synced_from = []
+    real_fsync = os.fsync
+
+    def slow_fsync(fd):
+        synced_from.append(threading.current_thread())
+        time.sleep(0.05)  # a disk that takes 50 ms to sync
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", slow_fsync)
+    log = FlightLog(tmp_path / "sync.mcap", wall_clock=FakeWallClock())
+    for k in range(5):
+        log.write_event(float(k), "failsafe_hold", {"reason": "pose stale"})
+    for _ in range(200):  # the background sync of those events (bounded wait)
+        if log.fsync_stats["syncs"]:
+            break
+        time.sleep(0.01)
+    assert log.fsync_stats["syncs"] >= 1 and not log.fsync_stats["errors"]
+    log.close()  # the final sync, after the writer is done, is the caller's
+    assert synced_from[-1] is threading.main_thread()
+    assert synced_from[:-1] and threading.main_thread() not in synced_from[:-1]
+
+
 def test_close_is_idempotent_and_a_closed_log_refuses_writes(tmp_path):
     log = FlightLog(tmp_path / "closed.mcap")
     log.close()
