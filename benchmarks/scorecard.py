@@ -127,10 +127,10 @@ from typing import Any, Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.app import Companion
+from companion.app import MOCAP_FORWARD_HZ, Companion
 from companion.config import VehicleConfig, load_site, load_vehicle, with_changes
 from companion.control_socket import request
-from companion.errors import AerograspError, InputRejected, LogError, MissionError, PreflightError
+from companion.errors import AerograspError, DeviceError, InputRejected, LogError, MissionError, PreflightError
 from companion.flightlog import FlightRecord, read_log
 from companion.loop import WallClock
 from companion.safety import Failsafe
@@ -192,6 +192,15 @@ def until_reached(attempt: Callable[[int], Any]) -> tuple[Any, list[str]]:
             if k == FLIGHT_ATTEMPTS:
                 raise NotReached(f"{exc} (attempt {k} of {FLIGHT_ATTEMPTS})") from None
     raise AssertionError("unreachable")
+
+
+def trial(attempt: Callable[[int], dict]) -> dict:
+    """One trial of a many-trial item: its counts, tried again if it did not get to its fault."""
+    try:
+        counts, unreached = until_reached(attempt)
+    except ScorecardError as exc:
+        return {"not_measured": str(exc), "pass": False}
+    return counts | ({"unreached_attempts": unreached} if unreached else {})
 
 
 def retried(attempt: Callable[[int], "Result"]) -> "Result":
@@ -1028,7 +1037,8 @@ def _invalid_frames(run: Run, attempt: int) -> Result:
 
 EXTREME_INTS = (0x7FFFFFFF, 0x80000000, 0xFFFFFFFF, 0x00010000)
 FUZZ_BATCH = 32
-FUZZ_DRAIN_S = 0.02
+FUZZ_DRAIN_S = 0.1
+FUZZ_MAX_SENT = 2  # at most this many times the datagrams asked for, however many the socket drops
 
 
 def fuzz_datagram(rng: np.random.Generator, seeds: list[bytes], session: list[bytes]) -> bytes:
@@ -1087,11 +1097,13 @@ def s6_natnet_fuzz(run: Run) -> Result:
             def handled() -> int:  # fuzzed datagrams the client has taken (the real stream's frames aside)
                 return client.stats.extra["datagrams"] - handled0 - (server.counters.frames_sent - streamed0)
 
-            for start in range(0, total, FUZZ_BATCH):
+            sent = 0
+            while handled() < total and sent < FUZZ_MAX_SENT * total:  # what the socket dropped is sent anew
                 base = handled()
-                batch = min(FUZZ_BATCH, total - start)
+                batch = min(FUZZ_BATCH, total - base)
                 for _ in range(batch):
                     server.send_raw(fuzz_datagram(rng, seeds, session))
+                sent += batch
                 t_end = time.monotonic() + FUZZ_DRAIN_S  # a loopback socket holds ~100 datagrams: let it drain
                 while handled() < base + batch and time.monotonic() < t_end:
                     await asyncio.sleep(0)  # one datagram per pass of the event loop
@@ -1104,13 +1116,14 @@ def s6_natnet_fuzz(run: Run) -> Result:
         finally:
             await client.close()
             await server.close()
-        return {"sent": total, "handled": taken, "rejected": sum(reasons.values()),
+        return {"sent": sent, "handled": taken, "rejected": sum(reasons.values()),
                 "decoder_faults": reasons.get("decoder_fault", 0), "escaped": len(escaped), "alive_after": alive,
                 "rejected_reasons": reasons}
 
     counts = asyncio.run(scenario())
-    passed = counts["escaped"] == 0 and counts["decoder_faults"] == 0 and counts["alive_after"]
-    return Result(passed, f"{counts['sent']} fuzzed datagrams, {counts['handled']} handled: {counts['escaped']} exceptions "
+    passed = (counts["handled"] >= total and counts["escaped"] == 0 and counts["decoder_faults"] == 0
+              and counts["alive_after"])
+    return Result(passed, f"{counts['handled']} fuzzed datagrams handled ({counts['sent']} sent): {counts['escaped']} exceptions "
                           f"escaped, {counts['decoder_faults']} past the parser, {counts['rejected']} rejected, "
                           f"{'still streaming' if counts['alive_after'] else 'client DEAD'} after", counts)
 
@@ -1240,6 +1253,7 @@ def _hostile_companion(vehicle: str, mission_path: str, site: str, vehicle_port:
     """S7's companion, in a process of its own behind a relay: hostile bursts while idle (a started
     link) and in hover (the Companion flying); sends back the bursts and the idle preflight."""
     from drivers.mavsdk_link import MavsdkLink
+    from drivers.natnet import NatNetClient
 
     cfg = load_vehicle(vehicle)
     mission = load_mission(mission_path, vehicle=cfg)
@@ -1247,15 +1261,31 @@ def _hostile_companion(vehicle: str, mission_path: str, site: str, vehicle_port:
     relay = MavlinkRelay(vehicle_port)
 
     async def idle() -> dict:
-        link = MavsdkLink(cfg, WallClock(), relay.url)
+        """A started link kept as the daemon keeps it while disarmed: the mocap pose forwarded."""
+        clock = WallClock()
+        link = MavsdkLink(cfg, clock, relay.url)
+        mocap = NatNetClient.from_site(load_site(site), cfg.hardware, clock=clock.now_s)
+
+        async def forward() -> None:
+            while True:
+                pose = mocap.latest()
+                if pose is not None:
+                    await link.send_mocap(pose)
+                await asyncio.sleep(1.0 / MOCAP_FORWARD_HZ)
+
+        await mocap.start()
+        forwarding = asyncio.create_task(forward())
         try:
             await link.start(timeout_s=10.0)
-            await asyncio.sleep(0.5)
+            await asyncio.sleep(1.0)
             problems = await link.preflight_problems()
             bursts = await _hostile_bursts(relay, link, rng)
-            return {"bursts": bursts, "preflight_unchanged": await link.preflight_problems() == problems}
+            after = await link.preflight_problems()
+            return {"bursts": bursts, "preflight_before": problems, "preflight_after": after}
         finally:
+            forwarding.cancel()
             await link.close()
+            await mocap.close()
 
     async def flight() -> dict:
         ports = hardware_backend(cfg, with_changes(load_site(site), mavlink=relay.url)).ports
@@ -1316,7 +1346,7 @@ def _mavlink_hygiene(run: Run, attempt: int) -> Result:
     vehicle_changes = sum(vehicle_changed(b) for b in bursts)
     companion_changes = sum(b["companion_changed"] for b in bursts)
     frames = sum(b["frames"] for b in bursts)
-    same_preflight = report["idle"]["preflight_unchanged"]
+    same_preflight = report["idle"]["preflight_after"] == report["idle"]["preflight_before"]
     passed = vehicle_changes == 0 and companion_changes == 0 and params_unchanged and same_preflight
     return Result(passed, f"{frames} hostile frames (foreign ids, bad CRC, truncated; idle and in hover): "
                           f"{vehicle_changes + companion_changes} state changes, parameters "
@@ -1324,7 +1354,8 @@ def _mavlink_hygiene(run: Run, attempt: int) -> Result:
                           f"{'unchanged' if same_preflight else 'CHANGED'}; flight {report['flight']['outcome']}",
                   {"frames": frames, "bursts": len(bursts), "vehicle_state_changes": vehicle_changes,
                    "companion_view_changes": companion_changes, "parameters_unchanged": params_unchanged,
-                   "idle_preflight_unchanged": same_preflight, "flight_outcome": report["flight"]["outcome"],
+                   "idle_preflight_unchanged": same_preflight, "idle_preflight": report["idle"]["preflight_after"],
+                   "flight_outcome": report["flight"]["outcome"],
                    "vehicle_counted_foreign": counters.foreign - counters0.foreign,
                    "vehicle_counted_bad_frames": counters.bad_frames - counters0.bad_frames})
 
@@ -1602,7 +1633,10 @@ def _drive_arm(cfg: VehicleConfig, rng: np.random.Generator, n: int) -> dict:
     excursion = np.zeros(2)  # furthest the joints went past their limits
 
     async def drive() -> tuple[bool, int]:
-        await arm.start()
+        try:
+            await arm.start()
+        except DeviceError as exc:
+            raise NotReached(f"the arm did not start: {exc}") from None
         try:
             for _ in range(n):
                 before = len(recorder.writes)
@@ -1649,8 +1683,12 @@ def _drive_arm(cfg: VehicleConfig, rng: np.random.Generator, n: int) -> dict:
 def s9_arm_commands(run: Run) -> Result:
     base = load_vehicle(TEST_HOST_VEHICLE)
     rng = run.rng("S9")
-    by_mode = {mode: _drive_arm(with_changes(base, joints=with_changes(base.joints, mode=mode)), rng, S9_COMMANDS_PER_MODE)
+    by_mode = {mode: trial(lambda k, mode=mode: _drive_arm(with_changes(base, joints=with_changes(base.joints, mode=mode)),
+                                                           rng, S9_COMMANDS_PER_MODE))
                for mode in ("position", "current")}
+    if any("not_measured" in c for c in by_mode.values()):
+        return Result(False, "not measured: " + "; ".join(c["not_measured"] for c in by_mode.values() if "not_measured" in c),
+                      by_mode)
     commands = sum(c["commands"] for c in by_mode.values())
     written = sum(c["goal_writes"] for c in by_mode.values())
     bad = sum(c["out_of_limit"] for c in by_mode.values())
@@ -1762,24 +1800,30 @@ PARAMETER_CASES = (
 )
 
 
+def _parameter_case(cfg: VehicleConfig, mission, directory: Path, seed: int, params: dict, name: str,
+                    attempt: int) -> dict:
+    with EmulatorHost(cfg, mission, seed, px4_params=params) as host:
+        ports = hardware_backend(cfg, load_site(host.site_file(directory / f"site-{attempt}.toml"))).ports
+        try:
+            asyncio.run(Companion(cfg, mission, ports).run())
+            refused, problems = False, []
+        except PreflightError as exc:
+            refused, problems = True, exc.problems
+        except DeviceError as exc:  # a device did not come up: preflight was never reached
+            raise NotReached(f"the devices did not start: {exc}") from None
+        armed = host.arm_commands_after(-math.inf) > 0 or any(s.armed for s in list(host.truth))
+    named = [p for p in problems if name in p]
+    return {"refused": refused, "armed": armed, "problem": named[0] if named else None,
+            "pass": refused and not armed and len(named) == 1 and "\n" not in named[0]}
+
+
 def s11_parameters(run: Run) -> Result:
     directory = run.scratch("S11")
     cfg = load_vehicle(TEST_HOST_VEHICLE)
     mission = load_mission(hover_mission(directory, 1.0), vehicle=cfg)
-    cases = {}
-    for params, name in PARAMETER_CASES:
-        label = ", ".join(f"{k}={v:g}" for k, v in params.items())
-        with EmulatorHost(cfg, mission, run.seed, px4_params=params) as host:
-            ports = hardware_backend(cfg, load_site(host.site_file(directory / "site.toml"))).ports
-            try:
-                asyncio.run(Companion(cfg, mission, ports).run())
-                refused, problems = False, []
-            except PreflightError as exc:
-                refused, problems = True, exc.problems
-            armed = host.arm_commands_after(-math.inf) > 0 or any(s.armed for s in list(host.truth))
-        named = [p for p in problems if name in p]
-        cases[label] = {"refused": refused, "armed": armed, "problem": named[0] if named else None,
-                        "pass": refused and not armed and len(named) == 1 and "\n" not in named[0]}
+    cases = {", ".join(f"{k}={v:g}" for k, v in params.items()):
+             trial(lambda k, params=params, name=name: _parameter_case(cfg, mission, directory, run.seed, params, name, k))
+             for params, name in PARAMETER_CASES}
     caught = sum(c["pass"] for c in cases.values())
     return Result(caught == len(PARAMETER_CASES), f"{caught} of {len(PARAMETER_CASES)} mis-set parameters caught: arming "
                                                   f"refused, the problem naming the parameter with its fix", cases)
@@ -1833,15 +1877,6 @@ def _restart_trial(run: Run, name: str, stop_first_s: float, attempt: int) -> di
             "daemon_up_after_restart_s": round(t_up - t_restart, 1), "arming_after_restart": arms_after,
             "offboard_after_restart": len(offboard_after), "modes_from_the_kill": modes,
             "landed_after_restart_s": round(final.t_s - t_restart, 1), "pass": ok}
-
-
-def trial(attempt: Callable[[int], dict]) -> dict:
-    """One trial of a many-trial item: its counts, tried again if it did not get to its fault."""
-    try:
-        counts, unreached = until_reached(attempt)
-    except ScorecardError as exc:
-        return {"not_measured": str(exc), "pass": False}
-    return counts | ({"unreached_attempts": unreached} if unreached else {})
 
 
 def s12_restart(run: Run) -> Result:
