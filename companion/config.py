@@ -363,10 +363,14 @@ class SimConfig(Section):
 
 @dataclass(frozen=True)
 class SafetyConfig(Section):
-    pose_stale_s: float = spec(0.1, lo=0.005, hi=5.0, basis="ASM", doc="mocap older than this → hold on inertial estimate")
-    pose_lost_s: float = spec(0.5, lo=0.01, hi=10.0, basis="ASM", doc="older than this → land (EKF2 stops EV fusion at 400 ms)")
-    imu_stale_s: float = spec(0.1, lo=0.005, hi=5.0, basis="ASM")
-    joints_stale_s: float = spec(0.1, lo=0.005, hi=5.0, basis="ASM")
+    pose_stale_s: float = spec(0.15, lo=0.005, hi=5.0, basis="DER", doc="mocap older than this → hold on the inertial "
+                               "estimate: 18 frames at Motive's 120 Hz, well inside EKF2's 0.4 s vision budget")
+    pose_lost_s: float = spec(0.75, lo=0.01, hi=10.0, basis="DER", doc="older than this → land: a 0.5 s gap is flown "
+                              "through on the IMU (≈ 2 cm of drift at a 0.2 m/s² bias), a 1 s gap is not")
+    imu_stale_s: float = spec(0.15, lo=0.005, hi=5.0, basis="DER", doc="30 HIGHRES_IMU samples at 200 Hz")
+    joints_stale_s: float = spec(0.15, lo=0.005, hi=5.0, basis="DER", doc="7 reads at the arm driver's slowest (50 Hz) cycle")
+    confirm_ticks: int = spec(2, lo=1, hi=20, basis="ASM", doc="a hold-class fault must be seen on this many "
+                              "consecutive ticks: one late sample on a busy host is not a failsafe")
     link_lost_s: float = spec(3.0, lo=1.5, hi=30.0, basis="DER", doc="no autopilot HEARTBEAT (1 Hz) or telemetry for this "
                               "long: the link counts as lost (3 missed heartbeats; MAVSDK's own heartbeat timeout is 3 s)")
     geofence_min_m: tuple[float, ...] = spec((-3.0, -3.0, -0.1), lo=-1e3, hi=1e3, basis="ASM")

@@ -14,7 +14,8 @@ turns reasons into a reaction with thresholds from :class:`~companion.config.Saf
   lost the autopilot's own land mode is asked for (``autopilot_land``), since the companion can
   no longer close the loop.
 * Severe faults (geofence, attitude/rate limits, non-finite state, pose lost, operator abort)
-  skip HOLD.
+  skip HOLD, at once. A hold-class fault must be present on ``confirm_ticks`` consecutive
+  updates first: one sample arriving a few milliseconds late on a busy host is not a fault.
 
 Nothing here reads a clock or a device; ``update`` takes the time and the reasons.
 """
@@ -108,15 +109,17 @@ class FailsafeMachine:
     reason: str = ""
     since_s: float = 0.0
     history: list[tuple[float, Failsafe, str]] = field(default_factory=list)
+    faulty_ticks: int = 0  # consecutive updates with a reason while NOMINAL
 
     def update(self, t_s: float, reasons: list[str]) -> Failsafe:
         if self.state is Failsafe.DISARMED:
             return self.state
         severe = [r for r in reasons if is_severe(r)]
         if self.state is Failsafe.NOMINAL:
+            self.faulty_ticks = self.faulty_ticks + 1 if reasons else 0
             if severe:
                 self._go(t_s, Failsafe.LAND, severe[0])
-            elif reasons:
+            elif self.faulty_ticks >= self.cfg.confirm_ticks:
                 self._go(t_s, Failsafe.HOLD, reasons[0])
         elif self.state is Failsafe.HOLD:
             if severe:

@@ -35,7 +35,7 @@ def test_every_number_in_the_shipped_file_says_where_it_comes_from():
     ({"body": {"mass_kg": "3"}}, "body.mass_kg = '3': must be a number"),
     ({"joints": {"alpha1_limits_rad": [1.0, 0.5]}}, "joints.alpha1_limits_rad"),
     ({"sim": {"physics_rate_hz": 1100.0}}, "must be an integer multiple of loop.rate_hz = 200"),
-    ({"safety": {"pose_stale_s": 0.6}}, "safety.pose_lost_s = 0.5: must exceed pose_stale_s"),
+    ({"safety": {"pose_stale_s": 0.8}}, "safety.pose_lost_s = 0.75: must exceed pose_stale_s"),
 ])
 def test_bad_values_are_rejected_naming_the_field(data, message):
     with pytest.raises(ConfigError) as err:

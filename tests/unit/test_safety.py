@@ -10,16 +10,39 @@ from companion.safety import Failsafe, FailsafeMachine, geofence, pose_check, ra
 CFG = SafetyConfig()
 
 
+TICK_S = 0.005
+
+
 def test_brief_pose_staleness_holds_then_recovers():
     fs = FailsafeMachine(CFG)
+    stale = pose_check(0.2, CFG)
     assert fs.update(0.0, []) is Failsafe.NOMINAL
-    assert fs.update(1.0, [pose_check(0.2, CFG)]) is Failsafe.HOLD
+    assert fs.update(1.0, [stale]) is Failsafe.NOMINAL  # seen once: not yet confirmed
+    assert fs.update(1.0 + TICK_S, [stale]) is Failsafe.HOLD
     assert fs.update(1.5, []) is Failsafe.NOMINAL
+
+
+def test_one_late_sample_is_not_a_failsafe():
+    """A 137 s hover through the real drivers on a loaded host held 11 times for samples a few
+    milliseconds past the limit, each late at one tick only."""
+    fs = FailsafeMachine(CFG)
+    late = f"joints stale ({CFG.joints_stale_s + 0.008:.3f} s > {CFG.joints_stale_s:.3f} s)"
+    for k in range(1000):
+        assert fs.update(k * TICK_S, [late] if k % 50 == 7 else []) is Failsafe.NOMINAL
+    assert not fs.history
+
+
+def test_the_staleness_limits_fit_the_device_rates_and_the_failsafe_budget():
+    mocap_period_s, imu_period_s, slowest_arm_read_s = 1 / 120, 1 / 200, 1 / 50  # SRC Motive; PX4 HIGHRES_IMU; driver
+    assert CFG.pose_stale_s >= 10 * mocap_period_s and CFG.pose_stale_s < 0.4  # before EKF2 stops fusing vision
+    assert 0.5 < CFG.pose_lost_s < 1.0  # a 0.5 s gap is flown through, a 1 s gap lands
+    assert CFG.imu_stale_s >= 10 * imu_period_s and CFG.joints_stale_s >= 5 * slowest_arm_read_s
 
 
 def test_persistent_fault_lands_after_hold_time():
     fs = FailsafeMachine(CFG)
     stale = pose_check(0.2, CFG)
+    fs.update(1.0 - TICK_S, [stale])
     fs.update(1.0, [stale])
     assert fs.update(1.0 + CFG.hold_s - 0.01, [stale]) is Failsafe.HOLD
     assert fs.update(1.0 + CFG.hold_s, [stale]) is Failsafe.LAND
@@ -28,7 +51,7 @@ def test_persistent_fault_lands_after_hold_time():
 
 
 def test_severe_faults_skip_hold():
-    for reason in (pose_check(0.6, CFG), geofence(np.array([0.0, 0.0, 3.5]), CFG),
+    for reason in (pose_check(CFG.pose_lost_s + 0.1, CFG), geofence(np.array([0.0, 0.0, 3.5]), CFG),
                    tilt(0.9, 0.0, CFG), rates(np.array([0.0, 7.0, 0.0]), CFG)):
         assert reason is not None
         fs = FailsafeMachine(CFG)
