@@ -60,6 +60,8 @@ def decode_request(line: bytes) -> dict:
         request = loads_json_strict(line.decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as exc:
         raise ProtocolError(f"request is not one line of JSON ({exc})") from None
+    except RecursionError:  # "[[[[…" thousands deep fits in one request line
+        raise ProtocolError("request is nested too deeply to be a request") from None
     if not isinstance(request, dict):
         raise ProtocolError(f"request = {type(request).__name__}: must be a JSON object")
     cmd = request.get("cmd")

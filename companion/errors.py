@@ -55,6 +55,17 @@ class LogError(AerograspError):
     exit_code = 8
 
 
+MAX_ECHOED_CHARS = 80  # a rejected value is shown, but never as a 200 kB line
+
+
+def echoed(value: object) -> str:
+    """``repr(value)``, shortened to :data:`MAX_ECHOED_CHARS` with its length said."""
+    text = repr(value)
+    if len(text) <= MAX_ECHOED_CHARS:
+        return text
+    return f"{text[:MAX_ECHOED_CHARS - 20]}… ({len(text)} characters)"
+
+
 def field_error(field: str, value: object, limit: str) -> ConfigError:
     """The one message shape for a bad value: ``field = value: limit``."""
-    return ConfigError(f"{field} = {value!r}: {limit}")
+    return ConfigError(f"{field} = {echoed(value)}: {limit}")

@@ -43,6 +43,7 @@ MAX_COORD_M = 100.0
 MAX_HEIGHT_M = 10.0
 MAX_DURATION_S = 600.0
 MAX_STEPS = 200
+MAX_TEXT_CHARS = 200  # names, labels and descriptions are for people reading one line
 MAX_ANGLE_DEG = 180.0
 PARAM_PREFIX = "$"
 
@@ -265,6 +266,8 @@ class _Table:
             return default
         if not isinstance(value, str):
             raise _fail(self.field(key), value, "must be a string")
+        if len(value) > MAX_TEXT_CHARS:
+            raise _fail(self.field(key), value, f"must be at most {MAX_TEXT_CHARS} characters (it has {len(value)})")
         if choices and value not in choices:
             raise _fail(self.field(key), value, "must be one of " + ", ".join(map(repr, choices)))
         return value

@@ -20,7 +20,8 @@ from companion.control_socket import (
 def test_decode_accepts_a_command_and_rejects_everything_else():
     assert decode_request(b'{"cmd": "start", "mission": "hover"}\n') == {"cmd": "start", "mission": "hover"}
     for bad in (b"not json\n", b"[1, 2]\n", b'{"cmd": "selfdestruct"}\n', b'{"cmd": "status", "x": NaN}\n',
-                b"\xff\xfe\n", b'{"cmd": "start", "mission": "' + b"a" * MAX_REQUEST_BYTES + b'"}\n'):
+                b"\xff\xfe\n", b'{"cmd": "start", "mission": "' + b"a" * MAX_REQUEST_BYTES + b'"}\n',
+                b"[" * 2000 + b"]" * 2000 + b"\n", b'{"cmd": ' + b"[" * 2000 + b"]" * 2000 + b"}\n"):
         with pytest.raises(ProtocolError):
             decode_request(bad)
 

@@ -119,6 +119,14 @@ def test_bad_missions_are_refused_naming_field_value_and_limit(mutate, expected)
     assert expected in str(err.value)
 
 
+def test_a_huge_label_is_refused_in_one_short_line():
+    with pytest.raises(MissionError) as err:
+        _mission(_set(["steps", 1, "label"], "x" * 200_000))
+    message = str(err.value)
+    assert "steps[1].label" in message and "at most 200 characters (it has 200000)" in message
+    assert len(message) < 300 and "(200002 characters)" in message  # the value is echoed, shortened
+
+
 def test_nan_literal_in_a_toml_file_is_refused():
     text = """
 [mission]
