@@ -279,11 +279,27 @@ def _mavutil_device(url: str) -> tuple[str, int]:
     return f"{scheme}:{rest}", 0
 
 
-def _param_value(msg) -> float:
-    """PX4 sends INT32 parameters bytewise in the float field."""
-    if msg.param_type == MAV_PARAM_TYPE_REAL32:
+MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE = 16  # SRC: MAVLink MAV_PROTOCOL_CAPABILITY
+MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST = 131072  # SRC
+
+
+def _param_value(msg, bytewise: bool) -> float:
+    """A PARAM_VALUE's value: an integer parameter's bytes sit in the float field when the
+    autopilot declares PARAM_ENCODE_BYTEWISE (PX4 does), else the float is the value cast."""
+    if msg.param_type == MAV_PARAM_TYPE_REAL32 or not bytewise:
         return float(msg.param_value)
     return float(struct.unpack("<i", struct.pack("<f", msg.param_value))[0])
+
+
+def param_encoding(capabilities: int | None) -> tuple[bool, str | None]:
+    """(bytewise?, a problem text or None) from AUTOPILOT_VERSION's capabilities."""
+    if capabilities is None:
+        return True, "no AUTOPILOT_VERSION: integer parameters decoded bytewise, as PX4 sends them"
+    if capabilities & MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE:
+        return True, None
+    if capabilities & MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST:
+        return False, None
+    return True, "the autopilot declares neither PARAM_ENCODE_BYTEWISE nor PARAM_ENCODE_C_CAST: integer parameters decoded bytewise"
 
 
 def probe_autopilot(cfg: VehicleConfig, url: str, detailed: bool, timeout_s: float) -> DeviceReport:
@@ -346,7 +362,8 @@ def _autopilot_details(conn, mavlink, report: DeviceReport, cfg: VehicleConfig, 
                                mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
     for name in names:
         conn.mav.param_request_read_send(target, 1, name.encode("ascii"), -1)
-    params: dict[str, float] = {}
+    param_messages = {}
+    capabilities = None
     counts: dict[str, int] = {}
     t0 = time.monotonic()
     while (remaining := t0 + DETAILED_WINDOW_S - time.monotonic()) > 0:
@@ -358,8 +375,15 @@ def _autopilot_details(conn, mavlink, report: DeviceReport, cfg: VehicleConfig, 
         if kind == "AUTOPILOT_VERSION":
             v = msg.flight_sw_version
             report.details["firmware"] = f"{v >> 24 & 0xFF}.{v >> 16 & 0xFF}.{v >> 8 & 0xFF}"
+            capabilities = int(msg.capabilities)
         elif kind == "PARAM_VALUE":
-            params[msg.param_id.rstrip("\0") if isinstance(msg.param_id, str) else msg.param_id] = _param_value(msg)
+            param_messages[msg.param_id.rstrip("\0") if isinstance(msg.param_id, str) else msg.param_id] = msg
+    # decoded once the window is over: AUTOPILOT_VERSION may arrive after the parameters
+    bytewise, encoding_problem = param_encoding(capabilities)
+    params = {name: _param_value(msg, bytewise) for name, msg in param_messages.items()}
+    report.details["param_encoding"] = "bytewise" if bytewise else "c_cast"
+    if encoding_problem and capabilities is not None:
+        report.problem(encoding_problem, "check the autopilot's firmware; PX4 declares PARAM_ENCODE_BYTEWISE")
     report.details["rates_hz"] = {k: round(n / DETAILED_WINDOW_S, 1) for k, n in sorted(counts.items())}
     report.details["parameters"] = params
     if "firmware" not in report.details:

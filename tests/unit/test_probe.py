@@ -190,3 +190,17 @@ def test_all_four_found_chooses_the_hardware():
     reports["natnet"].found = False
     with pytest.raises(HardwareMixError, match=r"not found natnet"):
         choose_backend(reports)
+
+
+def test_integer_parameters_are_decoded_as_the_autopilot_declares():
+    import struct
+    from types import SimpleNamespace
+
+    bytewise_value = struct.unpack("<f", struct.pack("<i", 3))[0]  # PX4: the int's bytes in the float
+    as_sent = SimpleNamespace(param_type=6, param_value=bytewise_value)  # MAV_PARAM_TYPE_INT32
+    cast = SimpleNamespace(param_type=6, param_value=3.0)  # an autopilot that casts
+    bytewise, problem = probe.param_encoding(probe.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+    assert bytewise and problem is None and probe._param_value(as_sent, bytewise) == 3.0
+    bytewise, problem = probe.param_encoding(probe.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+    assert not bytewise and problem is None and probe._param_value(cast, bytewise) == 3.0
+    assert probe.param_encoding(0)[1] is not None  # neither declared: said, not guessed silently
