@@ -536,6 +536,39 @@ def render_unit(text: str, command: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+NETWORK_DROPIN = Path("etc/systemd/system/aerograsp.service.d/network.conf")
+
+
+def network_dropin(site: SiteConfig) -> str:
+    """The unit's IP allow-list beyond loopback: the site's Motive PC and its multicast group,
+    and a network autopilot link. Host names cannot be resolved at install time: they are named
+    in a comment to be replaced by addresses."""
+    import ipaddress
+
+    hosts = []
+    if site.natnet_configured:
+        hosts.append(site.natnet_server()[0])
+    scheme, _, rest = site.mavlink.partition("://")
+    if scheme != "serial":
+        hosts.append(rest.rpartition(":")[0])
+    allow, unresolved = [], []
+    for host in hosts:
+        try:
+            address = ipaddress.ip_address(host)
+        except ValueError:
+            unresolved.append(host)
+            continue
+        if not address.is_loopback and not address.is_unspecified:
+            allow.append(str(address))
+    if site.natnet_configured:
+        allow.append(site.natnet_multicast)
+    lines = ["# written by `aerograsp install-service` from the site file; rerun it after editing that file",
+             "[Service]"]
+    lines += [f"IPAddressAllow={address}" for address in allow]
+    lines += [f"# {host}: a host name; put its address here as IPAddressAllow=ADDRESS" for host in unresolved]
+    return "\n".join(lines) + "\n"
+
+
 def install_service(root: Path = Path("/"), *, dry_run: bool = False, source_dir: Path | None = None,
                     command: Path | None = None) -> int:
     """Install below ``root``: the unit (ExecStart = this installation's command), the udev rules,
@@ -572,6 +605,15 @@ def install_service(root: Path = Path("/"), *, dry_run: bool = False, source_dir
             site.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(source_dir / SITE_TEMPLATE, site)
             site.chmod(0o644)
+    dropin = root / NETWORK_DROPIN
+    site_source = site if site.exists() else source_dir / SITE_TEMPLATE
+    print(f"{verb} {dropin} (what the service may reach beside loopback, from {site_source})")
+    if not dry_run:
+        from .config import load_site
+
+        dropin.parent.mkdir(parents=True, exist_ok=True)
+        dropin.write_text(network_dropin(load_site(site_source)), encoding="utf-8")
+        dropin.chmod(0o644)
     print(f"{'would link' if dry_run else 'link'} {link} -> {command}")
     if not dry_run:
         link.parent.mkdir(parents=True, exist_ok=True)

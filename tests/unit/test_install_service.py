@@ -34,10 +34,18 @@ def test_the_unit_the_rules_the_site_template_and_the_command_link(tmp_path, com
     assert not load_site(site).natnet_configured  # the template names no host: nothing is contacted
     assert "skipped (not the live root)" in capsys.readouterr().out  # no useradd below a scratch root
 
-    site.write_text('natnet = "motive.lab"\n')
+    dropin = (root / "etc/systemd/system/aerograsp.service.d/network.conf").read_text()
+    assert "IPAddressAllow" not in dropin.replace("# ", "").split("[Service]")[1]  # loopback only
+    assert re.search(r"^IPAddressDeny=any$", unit, re.M) and re.search(r"^IPAddressAllow=localhost$", unit, re.M)
+
+    site.write_text('natnet = "10.1.2.3"\nmavlink = "udpout://motive.lab:14540"\n')
     assert install_service(root, command=command) == 0  # a second install: new link, same site file
-    assert load_site(site).natnet == "motive.lab"
+    assert load_site(site).natnet == "10.1.2.3"
     assert "keep " in capsys.readouterr().out
+    dropin = (root / "etc/systemd/system/aerograsp.service.d/network.conf").read_text()
+    allowed = re.findall(r"^IPAddressAllow=(.+)$", dropin, re.M)
+    assert allowed == ["10.1.2.3", "239.255.42.99"]  # the Motive PC and its multicast group
+    assert "# motive.lab: a host name" in dropin
 
 
 def test_the_service_user_gets_the_groups_the_rules_ask_for():
