@@ -30,7 +30,7 @@ from typing import Any
 from .app import MOCAP_FORWARD_HZ, Companion, Ports
 from .config import SiteConfig, VehicleConfig
 from .control_socket import serve as serve_socket
-from .errors import AerograspError, ConfigError, DeviceError
+from .errors import AerograspError, ConfigError, DeviceError, PreflightError
 from .flightlog import FlightLog, dumps_json_safe
 from .loop import FixedRateLoop
 from .preflight import link_age_s
@@ -232,7 +232,8 @@ class Daemon:
                                 output_mode=self.cfg.control.output_mode, seed=self.seed,
                                 wall_time_s=time.monotonic() - wall0, log_path=flight.run_dir / "flight.mcap")
         except AerograspError as exc:
-            summary = {"mission": flight.mission_id, "outcome": f"refused: {exc}", "log": str(flight.run_dir / "flight.mcap")}
+            summary = {"mission": flight.mission_id, "outcome": flight_failure(exc, flew=flight.companion.loop is not None),
+                       "log": str(flight.run_dir / "flight.mcap")}
         except Exception as exc:
             summary = {"mission": flight.mission_id, "outcome": f"error: {type(exc).__name__}: {exc}",
                        "log": str(flight.run_dir / "flight.mcap")}
@@ -463,6 +464,13 @@ def client_command(args) -> int:
         print(f"aerograsp {args.command}: {reply['error']}", file=sys.stderr)
         return 1
     return 0
+
+
+def flight_failure(exc: AerograspError, flew: bool) -> str:
+    """The outcome of a flight that ended in an error: only a preflight refusal is a refusal."""
+    if isinstance(exc, PreflightError):
+        return f"refused: {exc}"
+    return f"{'failed in flight' if flew else 'failed before take-off'}: {exc}"
 
 
 def format_status(s: dict) -> str:

@@ -111,3 +111,12 @@ def test_status_shows_a_dead_link_by_its_age_though_its_last_sample_looks_health
     assert dead["connected"] is False and dead["age_s"] == 4.0 * limit_s and dead["health_ok"]
     alive = daemon_module._devices(idle_ports(100.0, telemetry_received_at(100.0 - 0.5)), CFG)["autopilot"]
     assert alive["connected"] is True and alive["age_s"] == 0.5
+
+
+def test_only_a_preflight_refusal_is_called_a_refusal():
+    from companion.daemon import flight_failure
+    from companion.errors import PreflightError
+
+    assert flight_failure(PreflightError(["COM_OF_LOSS_T = 0"]), flew=False).startswith("refused: preflight failed")
+    assert flight_failure(DeviceError("arm bus lost"), flew=True) == "failed in flight: arm bus lost"
+    assert flight_failure(DeviceError("no autopilot"), flew=False) == "failed before take-off: no autopilot"
