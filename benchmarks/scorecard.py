@@ -31,7 +31,7 @@ What each item does, exactly:
       COM_OBL_RC_ACT Land). Pass: the emulated commander leaves OFFBOARD for HOLD or LAND within
       COM_OF_LOSS_T of the last setpoint on its own clock (to its 4 ms decision step and the 5 ms
       recording step), and the vehicle ends disarmed on the ground.
-* S4  Mocap gaps in hover: the NatNet emulator sends no frame for 0.2 s and, 3.5 s later, 0.5 s
+* S4  Mocap gaps in hover: the NatNet emulator sends no frame for 0.2 s and, 2.5 s later, 0.5 s
       (one flight); 1 s (a second); 6 s (a third). Deviation = the largest distance of the true
       position from where it was at the gap's start, over the gap and 1 s after. Pass: 0.2 s ≤
       0.10 m and the mission goes on; 0.5 s ≤ 0.30 m and goes on; 1 s: a failsafe landing, disarmed
@@ -91,8 +91,9 @@ What each item does, exactly:
 Which figures need the Pi to be believed: S15 (loop timing) and S1 on a loaded host (the setpoint
 rate is the loop's rate); this machine's tails are the shared VM's, not a Pi's.
 
-Scheduling: S1, S15 and S2 run first and alone (their figures are timings); the other items then
-run in ``--jobs`` processes side by side (default 2), each a copy of this script on a subset. The
+Scheduling: S1 and S15 run first and alone (their flight's figures are loop timings); the other
+items then run in ``--jobs`` processes side by side (default 2), each a copy of this script on a
+subset (S2's 300 ms budget is about three times the stall guard's reaction measured here). The
 JSON: ``{"items": {"S1": {"verdict", "figure", "counts", "wall_s"}, …}, "machine": {…}, "quick",
 "seed", "wall_s"}``; the exit code is 0 only when every item run passes (2 for a bad argument).
 """
@@ -150,7 +151,7 @@ EMULATED_HOVER = ROOT / "tests" / "data" / "emulated-hover.toml"
 PICK_AND_PLACE = ROOT / "missions" / "builtin" / "pick-and-place.toml"
 CLI = [sys.executable, "-m", "companion.cli"]
 ITEMS = tuple(f"S{k}" for k in range(1, 16))
-ALONE = ("S1", "S15", "S2")  # timing figures: nothing else of the scorecard runs beside them
+ALONE = ("S1", "S15")  # loop timings: nothing else of the scorecard runs beside their flight
 
 HOVER_HEIGHT_M = 1.0
 TAKEOFF_S = 2.5
@@ -184,14 +185,15 @@ FLIGHT_ATTEMPTS = 2
 def until_reached(attempt: Callable[[int], Any]) -> tuple[Any, list[str]]:
     """``attempt(k)`` for k = 1, 2, … until one gets to its fault; (its value, why the others did not)."""
     unreached = []
-    for k in range(1, FLIGHT_ATTEMPTS + 1):
+    for k in range(1, FLIGHT_ATTEMPTS):
         try:
             return attempt(k), unreached
         except NotReached as exc:
             unreached.append(str(exc))
-            if k == FLIGHT_ATTEMPTS:
-                raise NotReached(f"{exc} (attempt {k} of {FLIGHT_ATTEMPTS})") from None
-    raise AssertionError("unreachable")
+    try:
+        return attempt(FLIGHT_ATTEMPTS), unreached
+    except NotReached as exc:
+        raise NotReached(f"{exc} (attempt {FLIGHT_ATTEMPTS} of {FLIGHT_ATTEMPTS})") from None
 
 
 def trial(attempt: Callable[[int], dict]) -> dict:
@@ -355,6 +357,13 @@ def names_the_arm(reason: Any) -> bool:
     Companion), rather than only that its joint readings went stale. This reads the log's text on
     purpose: what the operator is told is the thing judged."""
     return isinstance(reason, str) and "arm" in reason.replace("-", " ").split()
+
+
+def quiet_logging() -> None:
+    """Only errors from the drivers and MAVSDK: the items report what they measure themselves."""
+    import logging
+
+    logging.basicConfig(level=logging.ERROR, format="scorecard: %(name)s: %(message)s")
 
 
 def ms(seconds: float) -> str:
@@ -736,6 +745,7 @@ BLOCK_S = 2.0
 def _blocking_companion(vehicle: str, mission_path: str, site: str, connection) -> None:
     """S2's companion, in a process of its own: fly, and block the event loop for ``BLOCK_S`` in hover.
     Sends back (monotonic) when the block began and when the last ``send_setpoint`` returned."""
+    quiet_logging()
     cfg = load_vehicle(vehicle)
     mission = load_mission(mission_path, vehicle=cfg)
     ports = hardware_backend(cfg, load_site(site)).ports
@@ -904,7 +914,7 @@ def _judge_gap(o: GapOutcome) -> tuple[bool, str]:
     return o.landed and o.descent_m >= 0.3, f"descended {o.descent_m:.2f} m in the gap, {'landed' if o.landed else 'did not land'}"
 
 
-GAP_FLIGHTS = (("short", ((0.5, 0.2), (4.0, 0.5)), 8.0), ("1s", ((0.5, 1.0),), 6.0), ("6s", ((0.5, 6.0),), 10.0))
+GAP_FLIGHTS = (("short", ((1.0, 0.2), (3.5, 0.5)), 6.0), ("1s", ((1.0, 1.0),), 5.0), ("6s", ((1.0, 6.0),), 9.0))
 
 
 def s4_mocap_gaps(run: Run) -> Result:
@@ -1234,10 +1244,16 @@ def _companion_view(link) -> tuple:
     return (tel.armed, tel.flight_mode, tel.in_air) if tel is not None else None
 
 
-async def _hostile_bursts(relay: MavlinkRelay, link, rng: np.random.Generator) -> list[dict]:
-    """Bursts of hostile frames both ways; for each, when it ran and whether the link's view changed."""
+async def _hostile_bursts(relay: MavlinkRelay, link, rng: np.random.Generator,
+                          off_nominal: Callable[[], str | None] = lambda: None) -> list[dict]:
+    """Bursts of hostile frames both ways; for each, when it ran and whether the link's view changed.
+    A burst begins only while ``off_nominal()`` says nothing (a companion already in a failsafe of
+    its own would confound what the burst does): NotReached otherwise."""
     bursts = []
     for _ in range(S7_BURSTS):
+        why = off_nominal()
+        if why is not None:
+            raise NotReached(f"the companion left nominal flight before burst {len(bursts) + 1}: {why}")
         before, t0 = _companion_view(link), time.monotonic()
         for frame in hostile_frames(rng, _to_vehicle_messages(), COMPANION_IDS, S7_FRAMES_PER_BURST // 2):
             relay.to_vehicle(frame)
@@ -1296,9 +1312,22 @@ def _hostile_companion(vehicle: str, mission_path: str, site: str, vehicle_port:
                 return {"trouble": f"the flight ended before the hover: {task.exception() or task.result().outcome}"}
             await asyncio.sleep(0.05)
         await asyncio.sleep(SETTLE_S)
-        bursts = await _hostile_bursts(relay, ports.flight, rng)
+
+        def off_nominal() -> str | None:
+            if task.done():
+                return "the flight ended"
+            return None if companion.failsafe.state is Failsafe.NOMINAL else companion.failsafe.reason
+
+        try:
+            bursts = await _hostile_bursts(relay, ports.flight, rng, off_nominal)
+        except NotReached as exc:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, AerograspError):
+                await task
+            return {"trouble": str(exc)}
         return {"bursts": bursts, "outcome": (await task).outcome}
 
+    quiet_logging()
     try:
         connection.send({"idle": asyncio.run(idle()), "flight": asyncio.run(flight())})
     finally:
@@ -1710,6 +1739,7 @@ def _servo_stopped(servo) -> bool:
 def _relay_process(device_path: str, connection) -> None:
     """A SerialRelay in a process of its own (no share of the emulators' interpreter lock): sends its
     pty path, unplugs on any message, sends the unplug time."""
+    quiet_logging()
     relay = SerialRelay(device_path)
     connection.send(relay.port_path)
     connection.recv()
@@ -1969,8 +1999,8 @@ RUNNERS: dict[str, Callable[[Run], Result]] = {
     "S14": s14_sigkill_logs, "S15": s15_loop_timing,
 }
 # Rough quick-scale wall times, to spread the items over the --jobs processes evenly.
-ESTIMATED_S = {"S3": 20, "S4": 60, "S5": 40, "S6": 10, "S7": 30, "S8": 3, "S9": 20, "S10": 25, "S11": 35,
-               "S12": 60, "S13": 35, "S14": 40}
+ESTIMATED_S = {"S2": 17, "S3": 15, "S4": 55, "S5": 30, "S6": 11, "S7": 22, "S8": 1, "S9": 12, "S10": 20, "S11": 8,
+               "S12": 45, "S13": 27, "S14": 27}
 
 
 def run_item(item: str, run: Run) -> Result:
@@ -2073,9 +2103,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"scorecard: {exc}", file=sys.stderr)
         return 2
-    import logging
-
-    logging.basicConfig(level=logging.ERROR, format="scorecard: %(name)s: %(message)s")
+    quiet_logging()
     scale = QUICK if args.quick else FULL
     info = machine()
     t0 = time.monotonic()
