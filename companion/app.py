@@ -28,7 +28,7 @@ from . import frames, safety
 from .config import VehicleConfig
 from .control import make_controller
 from .control.allocation import to_actuator_setpoint, to_attitude_setpoint, to_joint_command
-from .errors import DeviceError, PreflightError
+from .errors import DeviceError, InputRejected, PreflightError
 from .estimation import StateEstimator
 from .loop import FixedRateLoop, LoopStats
 from .ports import ArmActuator, Clock, FlightLink, PoseSource, SpoolMotor
@@ -110,6 +110,8 @@ class Companion:
         self._spool_down_since = math.nan
         self._landing_since = math.nan
         self._takeover_land_s = math.inf
+        self._refused_commands: list[str] = []  # this tick's commands a device refused: next tick's reasons
+        self._refusing = False
         self._last_mocap_sent_s = -math.inf
         self._next_progress_s = -math.inf
         self._outcome = "completed"
@@ -309,9 +311,17 @@ class Companion:
         setpoint = (to_actuator_setpoint if self.output_mode is OutputMode.TORQUE else to_attitude_setpoint)(out, self.cfg)
         if self._landing():
             setpoint = await self._landing_setpoint(t_s, est, setpoint)
-        await p.flight.send_setpoint(setpoint)
+        # a command a device refuses is a failsafe reason for the next tick, not the end of the run:
+        # the autopilot keeps the last setpoint it took, the servos their last goal
+        try:
+            await p.flight.send_setpoint(setpoint)
+        except (InputRejected, DeviceError) as exc:
+            self._command_refused(t_s, "setpoint", exc)
         joint_command = to_joint_command(out, ref.chi, self.cfg)
-        p.arm.submit(joint_command)
+        try:
+            p.arm.submit(joint_command)
+        except (InputRejected, DeviceError) as exc:
+            self._command_refused(t_s, "joint command", exc)
         self._drive_release(t_s, spool)
         self._record(t_s, est, ref, out, setpoint, joint_command, spool)
         if self._landing() and self._touched_down(t_s, est):
@@ -323,11 +333,19 @@ class Companion:
             return False
         return True
 
+    def _command_refused(self, t_s: float, what: str, exc: Exception) -> None:
+        if not self._refused_commands and not self._refusing:  # logged when refusals begin, not every tick
+            self._event("command refused", {"what": what, "why": str(exc)})
+        self._refused_commands.append(f"{what} refused by the device ({exc})")
+
     def _reasons(self, t_s: float, est: StateEstimate, tel, joints) -> list[str]:
         cfg = self.cfg.safety
         imu = tel.imu if tel is not None else None
+        refused, self._refused_commands = self._refused_commands, []
+        self._refusing = bool(refused)
         checks = (
             *self._device_faults(),  # first: a lost bus is why its samples then go stale
+            *refused,
             safety.pose_check(est.pose_age_s, cfg),
             safety.stale("imu", t_s - imu.t_s if imu is not None else math.inf, cfg.imu_stale_s),
             safety.stale("joints", t_s - joints.t_s if joints is not None else math.inf, cfg.joints_stale_s),

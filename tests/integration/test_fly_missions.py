@@ -130,6 +130,35 @@ def test_long_mocap_dropout_ends_in_a_controlled_landing_never_a_crash():
     assert np.linalg.norm(world.plant.pos_enu_m[:2] - result.chi[0, :2]) < 0.5  # down where it took off
 
 
+@pytest.mark.parametrize("refusals, lands", [(1, False), (10**9, True)])
+def test_a_refused_command_is_a_failsafe_reason_not_the_end_of_the_run(refusals, lands):
+    """A joint command the arm refuses once is ridden through; one it keeps refusing holds, then
+    lands under control — never an exception out of the loop into the emergency land."""
+    from companion.errors import InputRejected
+
+    def refuse_joint_commands(world, companion):
+        arm, left = companion.ports.arm, [refusals]
+        submit = arm.submit
+
+        def refusing(command):
+            if left[0] > 0:
+                left[0] -= 1
+                raise InputRejected("command.goal_alpha_rad = [nan, nan]: must be finite")
+            submit(command)
+
+        arm.submit = refusing
+
+    result, world, _ = _fly_when_airborne(load_mission(str(HOVER), vehicle=CFG), refuse_joint_commands)
+    kinds = [kind for _, kind, _ in result.events]
+    assert kinds.count("command refused") == 1  # logged when the refusals begin, not every tick
+    if lands:
+        assert result.outcome.startswith("failsafe land: joint command refused by the device")
+    else:
+        assert result.outcome == "completed"
+        assert [state for _, state, _ in result.failsafe_history] == [Failsafe.DISARMED]  # no hold on the way
+    assert not world.commander.armed and world.plant.on_ground
+
+
 def test_operator_abort_mid_flight_lands_and_disarms():
     result, world, abort_s = _fly_when_airborne(load_mission(str(HOVER), vehicle=CFG),
                                                 lambda world, companion: companion.request_land("operator"))
