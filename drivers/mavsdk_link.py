@@ -153,6 +153,10 @@ def route_mavsdk_log() -> None:
     log_subscribe(_log_through_python)
 
 
+_HEALTH_FIELDS = ("is_gyrometer_calibration_ok", "is_accelerometer_calibration_ok", "is_magnetometer_calibration_ok",
+                  "is_local_position_ok", "is_global_position_ok", "is_home_position_ok", "is_armable")
+
+
 def check_url(url: str) -> str:
     """A MAVSDK connection URL this link can use, or a ConfigError saying how to write one."""
     return mavlink_url("mavlink", url)
@@ -535,6 +539,8 @@ class MavsdkLink:
             self._battery_v = float(battery.voltage_v)
 
     def _on_health(self, health, _user_data) -> None:
+        if not any(getattr(health, name, False) for name in _HEALTH_FIELDS):
+            return  # MAVSDK's default before the first SYS_STATUS, not a report: wait for one
         self._health = health
 
     # --- internals ----------------------------------------------------------------------------
