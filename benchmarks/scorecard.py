@@ -91,9 +91,10 @@ What each item does, exactly:
 Which figures need the Pi to be believed: S15 (loop timing) and S1 on a loaded host (the setpoint
 rate is the loop's rate); this machine's tails are the shared VM's, not a Pi's.
 
-Scheduling: S1 and S15 run first and alone (their flight's figures are loop timings); the other
-items then run in ``--jobs`` processes side by side (default 2), each a copy of this script on a
-subset (S2's 300 ms budget is about three times the stall guard's reaction measured here). The
+Scheduling: S1 and S15 run first and alone (their flight's figures are loop timings). Then, with
+``--jobs`` N > 1 (default 2), the items that fly no vehicle (S6, S8, S9, S11) run in one copy of
+this script beside N − 1 copies that fly the others (a flight takes about a core here; S2's 300 ms
+budget is about three times the stall guard's reaction measured). The
 JSON: ``{"items": {"S1": {"verdict", "figure", "counts", "wall_s"}, …}, "machine": {…}, "quick",
 "seed", "wall_s"}``; the exit code is 0 only when every item run passes (2 for a bad argument).
 """
@@ -152,6 +153,7 @@ PICK_AND_PLACE = ROOT / "missions" / "builtin" / "pick-and-place.toml"
 CLI = [sys.executable, "-m", "companion.cli"]
 ITEMS = tuple(f"S{k}" for k in range(1, 16))
 ALONE = ("S1", "S15")  # loop timings: nothing else of the scorecard runs beside their flight
+BENCH = ("S6", "S8", "S9", "S11")  # no vehicle flies: these run beside the flights
 
 HOVER_HEIGHT_M = 1.0
 TAKEOFF_S = 2.0
@@ -2038,11 +2040,14 @@ def run_item(item: str, run: Run) -> Result:
 
 
 def in_lanes(items: list[str], jobs: int) -> list[list[str]]:
-    """The items over ``jobs`` lanes, longest first onto the least loaded lane."""
-    lanes: list[list[str]] = [[] for _ in range(jobs)]
-    for item in sorted(items, key=lambda i: -ESTIMATED_S.get(i, 30)):
-        min(lanes, key=lambda lane: sum(ESTIMATED_S.get(i, 30) for i in lane)).append(item)
-    return [lane for lane in lanes if lane]
+    """The items that need no vehicle in one lane, the flights over the other ``jobs - 1``, longest
+    first onto the least loaded. One flight takes about a core here (plant, emulators, companion):
+    two at once on two cores made the servos' start-up replies late enough to fail."""
+    bench = [item for item in items if item in BENCH]
+    flights: list[list[str]] = [[] for _ in range(jobs - 1)]
+    for item in sorted((i for i in items if i not in BENCH), key=lambda i: -ESTIMATED_S.get(i, 30)):
+        min(flights, key=lambda lane: sum(ESTIMATED_S.get(i, 30) for i in lane)).append(item)
+    return [lane for lane in [bench, *flights] if lane]
 
 
 def run_lanes(lanes: list[list[str]], args: argparse.Namespace, tmp: Path) -> dict[str, Result]:
@@ -2134,7 +2139,7 @@ def main(argv: list[str] | None = None) -> int:
         run = Run(scale, args.seed, tmp, tuple(items))
         results = {item: run_item(item, run) for item in items if item in ALONE}
         rest = [item for item in items if item not in ALONE]
-        if args.jobs > 1 and len(rest) > 1:
+        if args.jobs > 1 and any(item in BENCH for item in rest) and any(item not in BENCH for item in rest):
             results.update(run_lanes(in_lanes(rest, args.jobs), args, tmp))
         else:
             results.update({item: run_item(item, run) for item in rest})
