@@ -481,7 +481,8 @@ class EmulatorHost:
         return asyncio.run_coroutine_threadsafe(coroutine, self._loop)
 
     def wait_for(self, predicate: Callable[[VehicleState], bool], timeout_s: float, what: str,
-                 process: "Process | None" = None, failure: type[ScorecardError] = ScorecardError) -> VehicleState:
+                 companion: "Process | Daemon | None" = None,
+                 failure: type[ScorecardError] = ScorecardError) -> VehicleState:
         t_end = time.monotonic() + timeout_s
         while True:
             if self.px4.error is not None:
@@ -489,26 +490,28 @@ class EmulatorHost:
             state = self.state()
             if predicate(state):
                 return state
-            if process is not None and process.returncode() is not None:
-                raise failure(f"the companion exited ({process.returncode()}) before {what}: {process.tail()}")
+            ended = companion.ended() if companion is not None else None
+            if ended is not None:
+                raise failure(f"{ended}, before {what}")
             if time.monotonic() > t_end:
                 raise failure(f"no {what} within {timeout_s:g} s")
             time.sleep(0.02)
 
-    def hold_started(self, timeout_s: float = COMPANION_START_S, process: "Process | None" = None) -> float:
+    def hold_started(self, timeout_s: float = COMPANION_START_S, companion: "Process | Daemon | None" = None) -> float:
         """Wait until the mission's hold has run ``SETTLE_S``; the monotonic time its hold began.
         NotReached when the companion never got there."""
         self.wait_for(lambda s: s.mode is FlightMode.OFFBOARD and s.pos_enu_m[2] > IN_HOVER_M, timeout_s,
-                      "take-off to the hover height", process, NotReached)
+                      "take-off to the hover height", companion, NotReached)
         offboard = next(c.t_wall_s for c in self.px4.mode_history if c.mode is FlightMode.OFFBOARD)
         hold_start = offboard + TAKEOFF_S
         time.sleep(max(0.0, hold_start + SETTLE_S - time.monotonic()))
-        if process is not None and process.returncode() is not None:
-            raise NotReached(f"the companion exited ({process.returncode()}) in the take-off: {process.tail()}")
+        ended = companion.ended() if companion is not None else None
+        if ended is not None:
+            raise NotReached(f"{ended}, in the take-off")
         return hold_start
 
-    def landed(self, timeout_s: float = LANDED_TIMEOUT_S, process: "Process | None" = None) -> VehicleState:
-        return self.wait_for(lambda s: not s.armed and s.on_ground, timeout_s, "disarmed on the ground", process)
+    def landed(self, timeout_s: float = LANDED_TIMEOUT_S, companion: "Process | Daemon | None" = None) -> VehicleState:
+        return self.wait_for(lambda s: not s.armed and s.on_ground, timeout_s, "disarmed on the ground", companion)
 
     def truth_between(self, t0: float, t1: float) -> list[VehicleState]:
         return [s for s in list(self.truth) if t0 <= s.t_s <= t1]
@@ -558,6 +561,11 @@ class Process:
     def returncode(self) -> int | None:
         return self._popen.poll()
 
+    def ended(self) -> str | None:
+        """How the command ended, once it has."""
+        code = self._popen.poll()
+        return None if code is None else f"the companion exited ({code}): {self.tail()}"
+
     def signal(self, sig: int) -> float:
         """Send ``sig``; the monotonic time it was sent."""
         t = time.monotonic()
@@ -606,6 +614,7 @@ class Daemon:
     def __init__(self, host: EmulatorHost, directory: Path, vehicle: Path):
         directory.mkdir(parents=True, exist_ok=True)
         self.socket = directory / "control.sock"
+        self._next_status_s = -math.inf
         site = host.site_file(directory / "site.toml")
         self.process = Process(["serve", "--backend", "hardware", "--config", str(vehicle), "--site", str(site),
                                 "--socket", str(self.socket), "--runs-dir", str(directory / "runs")],
@@ -616,6 +625,17 @@ class Daemon:
             return request(self.socket, message, timeout_s=5.0)
         except (AerograspError, OSError):
             return None
+
+    def ended(self) -> str | None:
+        """How the daemon, or the flight it was asked for, ended, once it has (asked at most 2 Hz)."""
+        ended = self.process.ended()
+        if ended is not None or time.monotonic() < self._next_status_s:
+            return ended
+        self._next_status_s = time.monotonic() + 0.5
+        status = self.call(cmd="status")
+        if status is not None and status["daemon"]["state"] == "idle" and status.get("last_run"):
+            return f"the daemon's flight ended: {status['last_run']['outcome'][:TAIL_CHARS]}"
+        return None
 
     def wait(self, predicate: Callable[[dict], bool], timeout_s: float, what: str,
              failure: type[ScorecardError] = ScorecardError) -> dict:
@@ -843,7 +863,7 @@ def _sigkill(run: Run, attempt: int) -> Result:
     with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed) as host:
         process, _ = fly(host, directory, mission, vehicle)
         with process:
-            host.hold_started(process=process)
+            host.hold_started(companion=process)
             t_kill = process.signal(signal.SIGKILL)
             process.wait(10.0)
             ended = host.landed()
@@ -893,7 +913,7 @@ def _gap_flight(run: Run, name: str, gaps: tuple[tuple[float, float], ...], hold
     with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed) as host:
         process, out = fly(host, directory, mission, vehicle)
         with process:
-            hold_start = host.hold_started(process=process)
+            hold_start = host.hold_started(companion=process)
             started = []
             for at_s, gap_s in gaps:
                 time.sleep(max(0.0, hold_start + at_s - time.monotonic()))
@@ -1030,7 +1050,7 @@ def _invalid_frames(run: Run, attempt: int) -> Result:
     with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed) as host:
         process, out = fly(host, directory, mission, vehicle)
         with process:
-            host.hold_started(process=process)
+            host.hold_started(companion=process)
             odometry_before = len(host.px4.odometry)
             t0, t1 = host.run_coroutine(_inject_invalid(host, run.rng("S5"), S5_FRAMES, sent)).result(inject_s + 30.0)
             code = process.wait(LANDED_TIMEOUT_S + 20.0)
@@ -1809,7 +1829,7 @@ def _arm_serial_lost(run: Run, attempt: int) -> Result:
         process = Process(["run", str(mission), "--backend", "hardware", "--site", str(site), "--out", str(out),
                            "--vehicle", str(vehicle)], directory / "output.txt")
         with process:
-            host.hold_started(process=process)
+            host.hold_started(companion=process)
             servos = [host.vehicle.dynamixel.servo(i) for i in host.vehicle.dynamixel.joint_ids]
             running = [not _servo_stopped(servo) for servo in servos]
             t_unplug = cable.unplug()
@@ -1902,7 +1922,7 @@ def _restart_trial(run: Run, name: str, stop_first_s: float, attempt: int) -> di
         with first.process:
             first.ready()
             first.start(mission)
-            host.hold_started(process=first.process)
+            host.hold_started(companion=first)
             if stop_first_s:
                 first.process.signal(signal.SIGSTOP)
                 time.sleep(stop_first_s)
@@ -1913,7 +1933,7 @@ def _restart_trial(run: Run, name: str, stop_first_s: float, attempt: int) -> di
         with second.process:
             second.wait(lambda s: s["daemon"]["state"] in ("idle", "flying"), COMPANION_START_S, "devices up")
             t_up = time.monotonic()
-            final = host.landed(timeout_s=LANDED_TIMEOUT_S, process=second.process)
+            final = host.landed(timeout_s=LANDED_TIMEOUT_S, companion=second.process)
             status = second.wait(lambda s: s["daemon"]["state"] == "idle" and s.get("last_run"), 30.0, "the takeover's end")
             record = read_log(Path(status["last_run"]["run_dir"]) / "flight.mcap")
             second.process.signal(signal.SIGTERM)
@@ -1953,7 +1973,7 @@ def _sigterm_trial(run: Run, k: int, attempt: int) -> dict:
         with daemon.process:
             daemon.ready()
             run_dir = daemon.start(mission)
-            host.hold_started(process=daemon.process)
+            host.hold_started(companion=daemon)
             t_term = daemon.process.signal(signal.SIGTERM)
             code = daemon.process.wait(40.0)
         final = host.landed(timeout_s=10.0)
