@@ -579,6 +579,19 @@ class Process:
             self.stop()
             raise ScorecardError(f"the companion did not exit within {timeout_s:g} s: {self.tail()}") from None
 
+    def flight_over(self, run_dir: Path, timeout_s: float) -> str:
+        """Wait for ``aerograsp run``'s flight to end, not for the figures it draws afterwards: its
+        run directory's summary (written first) appears, or it exits; then stop it. The outcome."""
+        summary, t_end = run_dir / "summary.json", time.monotonic() + timeout_s
+        while not summary.exists() and self._popen.poll() is None:
+            if time.monotonic() > t_end:
+                self.stop()
+                raise ScorecardError(f"the flight did not end within {timeout_s:g} s: {self.tail()}")
+            time.sleep(0.1)
+        time.sleep(0.1)  # the summary is written in one call; let it finish
+        self.stop()
+        return json.loads(summary.read_text())["outcome"] if summary.exists() else f"no summary: {self.tail()}"
+
     def stop(self) -> None:
         if self._popen.poll() is None:
             self._popen.kill()
@@ -664,7 +677,7 @@ class Daemon:
 
 @dataclass
 class LongHover:
-    exit_code: int
+    outcome: str
     hold_s: float  # planned
     hold_start_s: float  # monotonic
     hold_end_s: float  # monotonic: the landing's start, or whatever ended the hold first
@@ -672,7 +685,7 @@ class LongHover:
     tick_times: np.ndarray  # companion clock
     offset_s: float
     failsafes: list  # (monotonic, state, reason)
-    ending: str  # what the companion said last
+    ending: str  # what ended the flight: its summary's outcome, or the companion's last words
     unreached: list = field(default_factory=list)  # earlier attempts that never took off
 
     def cut_short(self, wanted_s: float) -> str:
@@ -702,7 +715,7 @@ def _long_hover(run: Run, hold_s: float, attempt: int) -> LongHover:
     with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed) as host:
         process, out = fly(host, directory, mission, vehicle=None)
         with process:
-            code = process.wait(hold_s + 2 * COMPANION_START_S)
+            outcome = process.flight_over(out, hold_s + 2 * COMPANION_START_S)
         try:
             record = read_log(out / "flight.mcap")
         except LogError:
@@ -718,8 +731,8 @@ def _long_hover(run: Run, hold_s: float, attempt: int) -> LongHover:
         endings += [e.t_s for e in failsafe_events(record, Failsafe.LAND)]
         end = min([t for t in endings if t > kinds["takeoff_done"]], default=ticks[-1]) + offset
         failsafes = [(e.t_s + offset, e.detail.get("state"), e.detail.get("reason")) for e in failsafe_events(record)]
-        return LongHover(code, hold_s, start, end, np.array([r.t_wall_s for r in list(host.px4.setpoints)]),
-                         ticks, offset, failsafes, process.tail())
+        return LongHover(outcome, hold_s, start, end, np.array([r.t_wall_s for r in list(host.px4.setpoints)]),
+                         ticks, offset, failsafes, outcome)
 
 
 def s1_setpoint_stream(run: Run) -> Result:
@@ -734,7 +747,7 @@ def s1_setpoint_stream(run: Run) -> Result:
                   {"hold_s": round(lasted, 1), "fewest_per_1s_window": fewest, "longest_gap_ms": round(1000 * gap, 1),
                    "setpoints": int(np.sum((hover.setpoint_times >= hover.hold_start_s) & (hover.setpoint_times <= end))),
                    "failsafes": len([f for f in hover.failsafes if hover.hold_start_s <= f[0] <= end]),
-                   "exit_code": hover.exit_code, "unreached_attempts": hover.unreached})
+                   "outcome": hover.outcome, "unreached_attempts": hover.unreached})
 
 
 def s15_loop_timing(run: Run) -> Result:
@@ -918,7 +931,7 @@ def _gap_flight(run: Run, name: str, gaps: tuple[tuple[float, float], ...], hold
             for at_s, gap_s in gaps:
                 time.sleep(max(0.0, hold_start + at_s - time.monotonic()))
                 started.append(_drop_mocap(host, gap_s))
-            process.wait(hold_s + LANDED_TIMEOUT_S)
+            process.flight_over(out, hold_s + LANDED_TIMEOUT_S)
             final = host.landed(timeout_s=5.0)
         record = read_log(out / "flight.mcap")
         offset = clock_offset_s(record, host)
@@ -1053,7 +1066,7 @@ def _invalid_frames(run: Run, attempt: int) -> Result:
             host.hold_started(companion=process)
             odometry_before = len(host.px4.odometry)
             t0, t1 = host.run_coroutine(_inject_invalid(host, run.rng("S5"), S5_FRAMES, sent)).result(inject_s + 30.0)
-            code = process.wait(LANDED_TIMEOUT_S + 20.0)
+            outcome = process.flight_over(out, LANDED_TIMEOUT_S + 20.0)
         window = (t0, t1 + 0.2)
         samples = host.truth_between(t0 - 3.0, window[1] + 0.5)
         t_truth = np.array([s.t_s for s in samples])
@@ -1080,7 +1093,7 @@ def _invalid_frames(run: Run, attempt: int) -> Result:
                    "ticks_in_window": int(inside.sum()), "ticks_reached": est_reached, "ticks_pose_stale": stale,
                    "failsafes": [e.detail.get("reason") for e in failsafe_events(record)][:4],
                    "worst_estimate_offset_m": round(worst, 3),
-                   "estimate_offset_before_m": round(float(np.nanmax(est_off[before])), 4), "exit_code": code})
+                   "estimate_offset_before_m": round(float(np.nanmax(est_off[before])), 4), "outcome": outcome})
 
 
 # --- S6: fuzzed NatNet datagrams -------------------------------------------------------------------
@@ -1840,6 +1853,7 @@ def _arm_serial_lost(run: Run, attempt: int) -> Result:
                         stopped[k] = time.monotonic() - t_unplug
                 time.sleep(0.001)
             code = process.wait(LANDED_TIMEOUT_S + 20.0)
+            ending = process.tail()
         final = host.landed(timeout_s=5.0)
         record = read_log(out / "flight.mcap")
         offset = clock_offset_s(record, host)
@@ -1856,6 +1870,7 @@ def _arm_serial_lost(run: Run, attempt: int) -> Result:
                           f"(expected {MISSION_NOT_COMPLETED}); {'the log names the arm' if named else 'NO event names the arm'}",
                   {"servo_stop_ms": [round(1000 * t, 1) if math.isfinite(t) else None for t in stopped],
                    "stopped_before_unplug": [not r for r in running], "failsafe_land": bool(landing), "exit_code": code,
+                   "ending": ending,
                    "disarmed_on_ground": on_ground, "events_naming_the_arm": len(named),
                    "events_after": [e.kind for e in after][:12],
                    "failsafe_reasons": [e.detail.get("reason") for e in after if e.kind == "failsafe"][:4]})
