@@ -1621,11 +1621,13 @@ class SerialRelay:
                 return
 
     def unplug(self) -> float:
-        """Cut the cable now; the monotonic time it was cut."""
+        """Cut the cable now; the monotonic time it was cut. The pty's number stays taken until
+        ``close`` (this side keeps a slave descriptor), so a driver still trying to reopen it
+        cannot land on some other device's pty meanwhile."""
         self._stop.set()
         self._thread.join(timeout=2.0)
         self.unplugged_s = time.monotonic()
-        for fd in (self._master, self._slave, self._device):
+        for fd in (self._master, self._device):
             with contextlib.suppress(OSError):
                 os.close(fd)
         return self.unplugged_s
@@ -1633,6 +1635,8 @@ class SerialRelay:
     def close(self) -> None:
         if math.isnan(self.unplugged_s):
             self.unplug()
+        with contextlib.suppress(OSError):
+            os.close(self._slave)
 
 
 GOAL_REGISTERS = tuple(r for r in dxl.REGISTERS if r.name in dxl.GOAL_REGISTERS)
