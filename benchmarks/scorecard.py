@@ -598,10 +598,14 @@ class Process:
             self._popen.wait(timeout=10.0)
 
     def tail(self) -> str:
-        """What the command said last about how it ended: its outcome or error line."""
+        """What the command said last about how it ended: its outcome or error line, or the
+        exception that ended it."""
         lines = [line.strip() for line in self.output.read_text(errors="replace").splitlines() if line.strip()]
-        said = [line for line in lines if line.startswith(("outcome:", "aerograsp ", "Traceback"))] or lines or [""]
-        return said[-1][:TAIL_CHARS]
+        said = [k for k, line in enumerate(lines) if line.startswith(("outcome:", "aerograsp ", "Traceback"))]
+        if not said:
+            return (lines[-1] if lines else "")[:TAIL_CHARS]
+        last = lines[-1] if lines[said[-1]].startswith("Traceback") else lines[said[-1]]
+        return last[:TAIL_CHARS]
 
     def __enter__(self) -> "Process":
         return self
@@ -998,6 +1002,7 @@ PER_TICK = ("nan", "inf", "bad quaternion", "repeated") * 4  # rejected before t
 INVALID_KINDS = ("jump", "wrong body", "stale", "nan", "inf", "bad quaternion", "repeated")
 REACHED_PX4_M = 0.10  # half the smallest injected displacement
 REACHED_ESTIMATE_M = 0.05  # what one fused 0.2 m jump does to the estimate (issue 11: 2 m → 0.48 m)
+STREAM_KEPT = 0.9  # of its frame rate the real stream must keep while the invalid frames go out
 
 
 def _unit_vector(rng: np.random.Generator) -> np.ndarray:
@@ -1005,24 +1010,19 @@ def _unit_vector(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def invalid_frame(kind: str, host: EmulatorHost, pose: PoseSample, rng: np.random.Generator) -> bytes:
-    """One hostile NAT_FRAMEOFDATA in the stream's version, about the mocap ``pose``; every kind also
-    carries a displaced position, so that one reaching the estimate or PX4 shows. Run on the
-    emulators' loop, where the stream's frame numbers are counted."""
-    natnet, hw = host.natnet, host.cfg.hardware
-    next_number = FIRST_FRAME_NUMBER + natnet.counters.frames_sent + natnet.counters.frames_skipped
-    body = motive.RigidBodyModel(hw.natnet_rigid_body, VEHICLE_BODY_ID)
-    number, latency_s = next_number, 0.01
+def invalid_frame(kind: str, hw, version: tuple[int, int], pos_enu_m: np.ndarray, rng: np.random.Generator) -> bytes:
+    """One hostile NAT_FRAMEOFDATA about the mocap position ``pos_enu_m``, frame number 0 (patched in
+    when it is sent); every kind also carries a displaced position, so that one reaching the
+    estimate or PX4 shows."""
+    body, latency_s = motive.RigidBodyModel(hw.natnet_rigid_body, VEHICLE_BODY_ID), 0.01
     if kind == "wrong body":
         body = motive.RigidBodyModel("intruder", VEHICLE_BODY_ID + 6)
     elif kind == "stale":
         latency_s = rng.uniform(0.1, 2.0)
-    elif kind == "repeated":
-        number = next_number - 1
-    displaced = PoseSample(t_s=0.0, pos_enu_m=pose.pos_enu_m + rng.uniform(0.2, 5.0) * _unit_vector(rng),
-                           q_wxyz=pose.q_wxyz, latency_s=latency_s)
-    transmit = motive.TICK_ORIGIN + round(time.monotonic() * MOTIVE_CLOCK_HZ)
-    content = motive.motive_frame(number, body, displaced, hw.natnet_up_axis, transmit, MOTIVE_CLOCK_HZ)
+    displaced = PoseSample(t_s=0.0, pos_enu_m=pos_enu_m + rng.uniform(0.2, 5.0) * _unit_vector(rng),
+                           q_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), latency_s=latency_s)
+    # the client reads only differences of the stamps (latency = transmit − mid-exposure)
+    content = motive.motive_frame(0, body, displaced, hw.natnet_up_axis, motive.TICK_ORIGIN, MOTIVE_CLOCK_HZ)
     record = content.rigid_bodies[0]
     if kind in ("nan", "inf"):
         pos = list(record.pos_motive_m)
@@ -1032,17 +1032,34 @@ def invalid_frame(kind: str, host: EmulatorHost, pose: PoseSample, rng: np.rando
         scale = rng.choice([rng.uniform(0.0, 0.9), rng.uniform(1.1, 3.0)])
         record = dataclasses.replace(record, q_motive_xyzw=tuple(scale * np.asarray(record.q_motive_xyzw)))
     content = dataclasses.replace(content, rigid_bodies=(record,))
-    return motive.encode_message(motive.NAT_FRAMEOFDATA, motive.encode_frame_of_data(natnet.stream_version, content))
+    return motive.encode_message(motive.NAT_FRAMEOFDATA, motive.encode_frame_of_data(version, content))
 
 
-async def _inject_invalid(host: EmulatorHost, rng: np.random.Generator, total: int, sent: dict) -> tuple[float, float]:
-    t0, k = time.monotonic(), 0
+FRAME_NUMBER_AT = 4  # after the 4-byte message header, a frame's payload begins with its int32 number
+POOL_PER_KIND = 64  # distinct frames of each kind, cycled: built beforehand, the sending stays cheap
+
+
+def invalid_frame_pool(host: EmulatorHost, rng: np.random.Generator) -> dict[str, list[bytes]]:
+    """Frames of every kind about where the vehicle hovers now, in the stream's version."""
+    pos, version = host.state().mocap_enu_m, host.natnet.stream_version
+    return {kind: [invalid_frame(kind, host.cfg.hardware, version, pos, rng) for _ in range(POOL_PER_KIND)]
+            for kind in INVALID_KINDS}
+
+
+async def _inject_invalid(host: EmulatorHost, pool: dict[str, list[bytes]], total: int,
+                          sent: dict) -> tuple[float, float]:
+    """``total`` frames from ``pool`` between the real ones, on the emulators' loop, where the
+    stream's frame numbers are counted: fresh numbers take the next real frame's, repeated ones
+    the last one sent."""
+    natnet, t0, k = host.natnet, time.monotonic(), 0
     while sum(sent.values()) < total:
-        with host.vehicle.world_lock:  # once a tick: the physics thread holds it most of the time
-            pose = host.vehicle.world.mocap()
+        next_number = FIRST_FRAME_NUMBER + natnet.counters.frames_sent + natnet.counters.frames_skipped
         for kind in (TAKES_A_NUMBER[k % len(TAKES_A_NUMBER)],) + PER_TICK:
             if sum(sent.values()) < total:
-                host.natnet.send_raw(invalid_frame(kind, host, pose, rng))
+                frame = bytearray(pool[kind][sent[kind] % POOL_PER_KIND])
+                number = next_number - 1 if kind == "repeated" else next_number
+                frame[FRAME_NUMBER_AT:FRAME_NUMBER_AT + 4] = number.to_bytes(4, "little", signed=True)
+                natnet.send_raw(bytes(frame))
                 sent[kind] += 1
         k += 1
         await asyncio.sleep(max(0.0, t0 + k * S5_TICK_S - time.monotonic()))
@@ -1064,8 +1081,10 @@ def _invalid_frames(run: Run, attempt: int) -> Result:
         process, out = fly(host, directory, mission, vehicle)
         with process:
             host.hold_started(companion=process)
-            odometry_before = len(host.px4.odometry)
-            t0, t1 = host.run_coroutine(_inject_invalid(host, run.rng("S5"), S5_FRAMES, sent)).result(inject_s + 30.0)
+            pool = invalid_frame_pool(host, run.rng("S5"))
+            odometry_before, streamed = len(host.px4.odometry), host.natnet.counters.frames_sent
+            t0, t1 = host.run_coroutine(_inject_invalid(host, pool, S5_FRAMES, sent)).result(inject_s + 30.0)
+            stream_hz = (host.natnet.counters.frames_sent - streamed) / (t1 - t0)  # the real frames meanwhile
             outcome = process.flight_over(out, LANDED_TIMEOUT_S + 20.0)
         window = (t0, t1 + 0.2)
         samples = host.truth_between(t0 - 3.0, window[1] + 0.5)
@@ -1084,6 +1103,9 @@ def _invalid_frames(run: Run, attempt: int) -> Result:
         est_reached = int(np.sum(~np.isfinite(est_off[inside]) | (est_off[inside] >= REACHED_ESTIMATE_M)))
         stale = int(np.sum(record["estimate"]["pose_age_s"][inside] > cfg.safety.pose_stale_s))
         worst = float(np.nanmax(est_off[inside])) if inside.any() else math.nan
+    if stream_hz < STREAM_KEPT * NATNET_RATE_HZ:  # the injection itself would have starved the real stream
+        return Result(False, f"not measured: the real mocap stream ran at {stream_hz:.0f} Hz during the injection",
+                      {"real_stream_hz": round(stream_hz, 1)})
     passed = odo_reached == 0 and est_reached == 0 and inside.any()
     return Result(passed, f"{sum(sent.values())} invalid frames: {odo_reached} of {len(odometry)} ODOMETRY off the mocap pose "
                           f"by ≥ {REACHED_PX4_M:g} m, {est_reached} of {int(inside.sum())} ticks' estimate ≥ "
@@ -1091,6 +1113,7 @@ def _invalid_frames(run: Run, attempt: int) -> Result:
                           f"before) (test host vehicle)",
                   {"sent": sent, "odometry_in_window": len(odometry), "odometry_reached": odo_reached,
                    "ticks_in_window": int(inside.sum()), "ticks_reached": est_reached, "ticks_pose_stale": stale,
+                   "real_stream_hz": round(stream_hz, 1), "injected_s": round(t1 - t0, 1),
                    "failsafes": [e.detail.get("reason") for e in failsafe_events(record)][:4],
                    "worst_estimate_offset_m": round(worst, 3),
                    "estimate_offset_before_m": round(float(np.nanmax(est_off[before])), 4), "outcome": outcome})
