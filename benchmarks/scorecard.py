@@ -17,7 +17,8 @@ margins runs the test host's file with that margin at its shipped value. Mission
 take off to 1 m in 2 s, hold, land at 0.5 m/s. The companion's clock is put on this process's
 monotonic clock by the ARM command: its arrival at the emulator against the log's ``armed`` event.
 A flight that ends, or never starts, before its fault is due has measured nothing: it is flown
-again once, and the failed attempt is reported in the item's counts.
+again, up to three times in all (on a loaded host the servos' start-up replies come late now and
+then), and the failed attempts are reported in the item's counts.
 
 What each item does, exactly:
 
@@ -181,7 +182,7 @@ class NotReached(ScorecardError):
     flight is tried again (up to ``FLIGHT_ATTEMPTS``) and the failed attempts are reported."""
 
 
-FLIGHT_ATTEMPTS = 2
+FLIGHT_ATTEMPTS = 3
 
 
 def until_reached(attempt: Callable[[int], Any]) -> tuple[Any, list[str]]:

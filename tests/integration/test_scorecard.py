@@ -20,8 +20,9 @@ pytestmark = pytest.mark.timeout(280)
 @pytest.fixture(scope="module")
 def scorecard(tmp_path_factory):
     out = tmp_path_factory.mktemp("scorecard") / "scorecard.json"
+    # one item after the other: the arm's bench (S9) beside a flight (S7) is the load that makes servos answer late
     run = subprocess.run([sys.executable, str(SCORECARD), "--quick", "--json", str(out), "--only", ",".join(ITEMS),
-                          "--jobs", "2"], capture_output=True, text=True, timeout=270, cwd=ROOT)
+                          "--jobs", "1"], capture_output=True, text=True, timeout=270, cwd=ROOT)
     return run, json.loads(out.read_text())
 
 
