@@ -43,7 +43,8 @@ What each item does, exactly:
       repeated frame numbers, non-unit quaternions (each also displaced 0.2–5 m) and position
       jumps of 0.2–5 m. Pass: no ODOMETRY on the wire within the window is non-finite or ≥ 0.10 m
       from the emulator's mocap pose, and no tick's estimate in the flight log is ≥ 0.05 m from
-      it (a fused 0.2 m jump moves the estimate ≈ 0.05 m).
+      it (a fused 0.2 m jump moves the estimate ≈ 0.05 m). The frames are built beforehand and
+      only numbered as they go; a real stream slowed below 90 % of its rate is "not measured".
 * S6  100,000 (``--quick``: 20,000) fuzzed datagrams (random bytes; mutated, truncated, bit-flipped,
       over-counted and re-sized frames of every NatNet version; random other messages) sent to a
       started NatNet client from its server's socket. Pass: no exception reaches the event loop,
