@@ -51,6 +51,7 @@ import collections
 import logging
 import math
 import os
+import termios
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -270,7 +271,7 @@ class Xm430Bus:
         if self.port.is_open:
             try:
                 self.port.ser.flush()  # the last sync write has no reply: let it leave first
-            except OSError:  # SerialException too: a port that vanished cannot be flushed
+            except (OSError, termios.error):  # SerialException too, and tcdrain's EIO: a port that vanished cannot be flushed
                 pass
             try:
                 self.port.closePort()
@@ -726,7 +727,7 @@ class DynamixelArm:
                     bus.sync_write(ADDR_GOAL_POSITION, 4, {i: r.position_counts for i, r in readings.items()})
                 if self.mode is JointMode.CURRENT:
                     bus.sync_write(ADDR_TORQUE_ENABLE, 1, {i: 1 for i in self.ids})
-        except (DeviceError, OSError) as exc:
+        except (DeviceError, OSError, termios.error) as exc:
             self._event(f"closing: {exc}")
         finally:
             bus.close()

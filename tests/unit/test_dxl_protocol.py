@@ -380,3 +380,21 @@ def test_driver_survives_garbage_replies(garbage):
     bus_fast, _ = fake_bus(lambda data: garbage, fast=True)
     readings = bus_fast.read_present()
     assert readings is None or set(readings) == {1, 2}
+
+
+def test_closing_a_bus_whose_adapter_vanished_does_not_raise():
+    """tcdrain on a pulled adapter raises termios.error (EIO), which is no OSError: closing must
+    still end cleanly, so a flight that lost its arm exits with the mission's outcome."""
+    import termios
+    from types import SimpleNamespace
+
+    from drivers.dynamixel_arm import Xm430Bus
+
+    def vanished():
+        raise termios.error(5, "Input/output error")
+
+    bus = Xm430Bus.__new__(Xm430Bus)
+    closed = []
+    bus.port = SimpleNamespace(is_open=True, ser=SimpleNamespace(flush=vanished), closePort=lambda: closed.append(True))
+    bus.close()
+    assert closed == [True]
