@@ -29,13 +29,13 @@ from .config import VehicleConfig
 from .control import make_controller
 from .control.allocation import to_actuator_setpoint, to_attitude_setpoint, to_joint_command
 from .errors import DeviceError, InputRejected, PreflightError
-from .estimation import StateEstimator
+from .estimation import PoseVerdict, StateEstimator
 from .loop import FixedRateLoop, LoopStats
 from .ports import ArmActuator, Clock, FlightLink, PoseSource, SpoolMotor
 from .release import OpeningRoutine
 from .report import rms_per_dof
 from .safety import Failsafe, FailsafeMachine
-from .types import AttitudeSetpoint, FlightMode, OutputMode, Reference, StateEstimate
+from .types import AttitudeSetpoint, FlightMode, OutputMode, PoseSample, Reference, StateEstimate
 
 MOCAP_FORWARD_HZ = 50.0  # ODOMETRY to PX4 at 30–50 Hz [SRC: reference/mavlink-px4.md]
 FIRST_SAMPLES_TIMEOUT_S = 5.0
@@ -85,7 +85,7 @@ class Companion:
         self.ports = ports
         self.controller = make_controller(controller, cfg)
         self.output_mode = OutputMode(cfg.control.output_mode)
-        self.estimator = StateEstimator()
+        self.estimator = StateEstimator(safety=cfg.safety)
         self.failsafe = FailsafeMachine(cfg.safety)
         self.log = log
         self.progress = progress
@@ -113,6 +113,8 @@ class Companion:
         self._refused_commands: list[str] = []  # this tick's commands a device refused: next tick's reasons
         self._refusing = False
         self._last_mocap_sent_s = -math.inf
+        self._last_mocap_sent: PoseSample | None = None
+        self._mocap_track_counts = (0, 0)  # (tracks lost, re-acquired) already reported
         self._next_progress_s = -math.inf
         self._outcome = "completed"
         self._grasp: dict = {"triggered": False, "t_s": None, "offset_mm": None, "held": False, "released_t_s": None}
@@ -176,10 +178,11 @@ class Companion:
         while True:
             t = p.clock.now_s()
             tel = p.flight.telemetry()
-            await self._forward_mocap(t)
             est = self.estimator.update(t, p.pose.latest(), tel.imu if tel is not None else None, p.arm.latest())
+            await self._forward_mocap(t)
             self._estimate = est or self._estimate
-            have = {"mocap pose": est is not None, "autopilot telemetry": tel is not None,
+            fresh_pose = est is not None and est.pose_age_s <= self.cfg.safety.pose_stale_s  # not one the gate keeps rejecting
+            have = {"mocap pose": fresh_pose, "autopilot telemetry": tel is not None,
                     "arm joints": p.arm.latest() is not None, "spool motor": p.spool.latest() is not None}
             # a few frames settle the filter (and give PX4's EKF2 a vision stream before arming)
             if all(have.values()) and est.t_s - self._first_estimate_t(est) >= 0.5:
@@ -247,10 +250,21 @@ class Companion:
     # --- the tick ---------------------------------------------------------------------------
 
     async def _forward_mocap(self, t_s: float) -> None:
-        pose = self.ports.pose.latest()
-        if pose is not None and t_s - self._last_mocap_sent_s >= 1.0 / MOCAP_FORWARD_HZ - 1e-9:
-            self._last_mocap_sent_s = t_s
+        """The estimator's newest accepted frame, each once: never a raw or rejected one, never a repeat."""
+        pose = self.estimator.accepted_pose
+        if pose is not None and pose is not self._last_mocap_sent \
+                and t_s - self._last_mocap_sent_s >= 1.0 / MOCAP_FORWARD_HZ - 1e-9:
+            self._last_mocap_sent_s, self._last_mocap_sent = t_s, pose
             await self.ports.flight.send_mocap(pose)
+
+    def _note_mocap_track(self) -> None:
+        stats = self.estimator.stats
+        counts = (stats.tracks_lost, stats.verdicts[PoseVerdict.REACQUIRED])
+        kinds = ("mocap track lost", "mocap track reacquired")
+        for kind, before, now in zip(kinds, self._mocap_track_counts, counts):
+            if now > before:
+                self._event(kind, {"rejected": stats.rejected})
+        self._mocap_track_counts = counts
 
     def _current_reference(self) -> Reference:
         if self.sequencer is not None:
@@ -264,10 +278,11 @@ class Companion:
         dt = 0.0 if math.isnan(self._last_t_s) else t_s - self._last_t_s
         self._last_t_s = t_s
         tel = p.flight.telemetry()
-        await self._forward_mocap(t_s)
         joints = p.arm.latest()
         est = self.estimator.update(t_s, p.pose.latest(), tel.imu if tel is not None else None, joints)
         est = self._estimate = est or self._estimate
+        await self._forward_mocap(t_s)
+        self._note_mocap_track()
         spool = p.spool.latest()
         band_closed = spool.band_closed if spool is not None else None
         if tel is not None and not tel.armed:
@@ -462,7 +477,8 @@ class Companion:
             self.log.write_tick(t_s, estimate=est, reference=ref, true_chi=true_chi, true_dchi=true_dchi,
                                 control=out, setpoint=setpoint, joint_command=joint_command, gripper=gripper,
                                 step_index=step_index, tracked=tracked,
-                                extra={"failsafe": {"state": self.failsafe.state.value, "reason": self.failsafe.reason}})
+                                extra={"failsafe": {"state": self.failsafe.state.value, "reason": self.failsafe.reason},
+                                       "mocap_gate": self.estimator.stats.as_dict()})
         if self.progress is not None and t_s >= self._next_progress_s:
             self._next_progress_s = t_s + PROGRESS_PERIOD_S
             self.progress({"t_s": t_s, "step": self.step if out is not None else "autopilot land",

@@ -380,6 +380,10 @@ class SafetyConfig(Section):
     hold_s: float = spec(2.0, lo=0.0, hi=60.0, basis="ASM", doc="hold this long before landing when the fault persists")
     land_speed_m_s: float = spec(0.4, lo=0.05, hi=3.0, basis="ASM")
     max_position_error_m: float = spec(1.0, lo=0.05, hi=20.0, basis="ASM")
+    max_speed_m_s: float = spec(5.0, lo=0.1, hi=50.0, basis="ASM", doc="the fastest the vehicle can move: a mocap pose "
+                                "implying more is rejected (missions may command up to 5 m/s)")
+    max_accel_m_s2: float = spec(20.0, lo=0.5, hi=200.0, basis="ASM", doc="the hardest the vehicle can accelerate: a mocap "
+                                 "pose implying more is rejected (4 × 20 N on 2.89 kg − g ≈ 18 m/s² straight up)")
 
     def check(self) -> None:
         if not self.pose_stale_s < self.pose_lost_s:

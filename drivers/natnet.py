@@ -10,8 +10,9 @@ An asyncio client written from the packet layout (reference/natnet-optitrack.md)
   command socket, which sends NAT_KEEPALIVE on a timer (not per packet). Multicast: a second
   socket bound to the data port joins the group on the configured interface.
 * **Frames.** Every read is bounds-checked first; counts that overrun the datagram, bad section
-  sizes, a suffix of the wrong length, non-finite or out-of-range values, and datagrams from
-  anyone but the server are counted in ``stats.rejected`` and dropped. Nothing raises out of the
+  sizes, a suffix of the wrong length, non-finite or out-of-range values, a frame that names the
+  vehicle's body twice, and datagrams from anyone but the server are counted in ``stats.rejected``
+  and dropped. Nothing raises out of the
   datagram handler and nothing from a rejected datagram reaches :meth:`NatNetClient.latest`.
   From 4.1 the sections carry byte sizes and are skipped by them; before 4.1 they are walked.
   The 4.1+ precision timestamps are recognised from the suffix length (14 or 10 bytes left after
@@ -798,6 +799,8 @@ class NatNetClient:
             raise PacketRejected("no_session", "NAT_FRAMEOFDATA before the server info")
         frame = decode_frame(data, start, end, self._version)
         body = frame.rigid_body(self._rigid_body_id) if self._rigid_body_id is not None else None
+        if body is not None:
+            self._check_unique(frame, body.id)
         tracked = body is not None and body.tracking_valid
         if tracked:
             self._check_body(body)
@@ -829,6 +832,13 @@ class NatNetClient:
             self._latest = PoseSample(t_s=receive_s - latency_s, pos_enu_m=pos_enu_m, q_wxyz=q_wxyz,
                                       tracking_valid=True, latency_s=latency_s, frame_number=frame.frame_number)
             extra["samples"] += 1
+
+    @staticmethod
+    def _check_unique(frame: MocapFrame, body_id: int) -> None:
+        copies = sum(1 for body in frame.rigid_bodies if body.id == body_id)
+        if copies > 1:
+            raise PacketRejected("ambiguous_body", f"frame {frame.frame_number} holds rigid body {body_id} "
+                                                   f"{copies} times: which one is the vehicle is unknown")
 
     @staticmethod
     def _check_body(body: RigidBodyRecord) -> None:

@@ -440,6 +440,8 @@ HOSTILE = {
     "long_quaternion": (lambda v: message(7, with_body(v, q=(0.0, 0.0, 0.0, 1.1))), "bad_quaternion"),
     "far_position": (lambda v: message(7, with_body(v, pos=(5000.0, 0.0, 0.0))), "out_of_range"),
     "negative_error": (lambda v: message(7, with_body(v, error=-0.1)), "out_of_range"),
+    "body_twice": (lambda v: message(7, rich_frame(v, bodies=[(7, POS_M, Q_XYZW, 0.0005, 1),
+                                                           (7, (9.0, 9.0, 9.0), Q_XYZW, 0.0005, 1)])), "ambiguous_body"),
     "stamps_reversed": (lambda v: message(7, rich_frame(v, mid=BIG_TICKS, received=BIG_TICKS - 2,
                                                          transmit=BIG_TICKS - 1)), "bad_timestamps"),
     "latency_2_s": (lambda v: message(7, rich_frame(v, mid=BIG_TICKS, received=BIG_TICKS + 1,
