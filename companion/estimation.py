@@ -22,7 +22,8 @@ reads a clock or a device.
 * it is a pose at all: finite, a unit quaternion;
 * it continues the mocap stream: the vehicle could have got there from the previous frame at the
   estimated velocity, accelerating no harder and moving and turning no faster than the vehicle's
-  limits (``SafetyConfig``), to within the noise. A glitch or a jump breaks the stream;
+  limits (``SafetyConfig``), to within the noise or ``smallest_jump_m``. A glitch or a jump breaks
+  the stream;
 * after a break, until a frame is accepted again, each frame must also be physically reachable
   from the last accepted estimate and pass a χ² gate (3 DOF each) on its position and attitude
   innovations against the estimator's prediction at the capture instant, with the innovation
