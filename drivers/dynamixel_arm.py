@@ -15,7 +15,7 @@ watchdog period the next cycle re-arms a tripped watchdog (98 := 0, then the set
 A lost port (an OSError or SerialException: the adapter unplugged, its descriptor gone) or any
 other exception out of a cycle does not end the thread. It logs an event, sets ``fault`` (a
 :class:`DeviceFault`, which the application turns into a failsafe reason; ``latest()`` meanwhile
-ages), closes the port and reopens it with a backoff from ``RECONNECT_FIRST_S`` doubling to
+ages), closes the port and reopens it with a backoff from ``reconnect.RECONNECT_FIRST_S`` doubling to
 ``RECONNECT_MAX_S``, pings and re-configures both servos (a brown-out resets their RAM: torque,
 watchdog, goals) and resumes, counting ``faults``, ``reconnect_attempts`` and ``reconnects`` in
 ``stats.extra``. Goals from before the loss are dropped: the servos come back holding zero
@@ -54,7 +54,7 @@ import os
 import termios
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -65,8 +65,10 @@ from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, GroupSyncWrite, PacketHan
 from companion.config import HardwareConfig, JointsConfig
 from companion.errors import DeviceError, InputRejected, field_error
 from companion.ports import LinkStats
-from companion.types import DeviceFault, DeviceFaultKind, JointCommand, JointMode, JointState
+from companion.types import DeviceFault, JointCommand, JointMode, JointState
 from companion.validation import joint_goal
+
+from .reconnect import lost_port_fault, reconnect
 
 log = logging.getLogger(__name__)
 
@@ -110,8 +112,6 @@ REBOOT_ANSWER_TIMEOUT_S = 1.0
 MAX_PLAUSIBLE_SPEED_UNITS = 2048  # twice the Velocity Limit range: beyond is a corrupt reply
 MAX_PWM_UNITS = 885  # SRC: PWM Limit range
 MAX_MULTI_TURN_COUNTS = 256 * 4096  # SRC: ±256 turns in extended position mode
-RECONNECT_FIRST_S = 0.05  # a port error that clears at once (a glitch) costs little more than this
-RECONNECT_MAX_S = 1.0  # a re-enumerating USB adapter is back after about a second
 
 
 def _signed(value: int, bits: int) -> int:
@@ -556,34 +556,28 @@ class DynamixelArm:
                     self._event(str(exc))
 
     def _lose_bus(self, exc: Exception) -> None:
-        kind = DeviceFaultKind.PORT_ERROR if isinstance(exc, OSError) else DeviceFaultKind.THREAD_ERROR
-        self._fault = DeviceFault(device="arm", kind=kind, since_s=self._clock(), detail=f"{type(exc).__name__}: {exc}")
+        self._fault = lost_port_fault("arm", exc, self._clock(), (OSError,))
         self._stats.extra["faults"] += 1
-        self._event(f"bus on {self.bus.port_name} lost ({kind.value}: {type(exc).__name__}: {exc}); reconnecting")
+        self._event(f"bus on {self.bus.port_name} lost ({self._fault.kind.value}: {self._fault.detail}); reconnecting")
 
     def _reconnect(self) -> None:
         """Close the port, then reopen and re-configure until it works or the arm is closed."""
-        delay_s = RECONNECT_FIRST_S
-        while not self._stop.wait(delay_s):
-            delay_s = min(2.0 * delay_s, RECONNECT_MAX_S)
-            self._stats.extra["reconnect_attempts"] += 1
-            self._fault = replace(self._fault, reconnect_attempts=self._fault.reconnect_attempts + 1)
+        def reopen() -> None:
             with self._bus_lock:
-                try:
-                    self.bus.close()
-                    with self._lock:
-                        self._pending = None  # a goal from before the loss is not what the servos should do now
-                    self._commanded = False
-                    self._discard_next = False
-                    self._open_and_configure()
-                except Exception as exc:  # the port is still gone or the servos do not answer yet
-                    self._event(f"reconnect attempt {self._fault.reconnect_attempts}: {type(exc).__name__}: {exc}")
-                    continue
-            self._stats.extra["reconnects"] += 1
+                self.bus.close()
+                with self._lock:
+                    self._pending = None  # a goal from before the loss is not what the servos should do now
+                self._commanded = False
+                self._discard_next = False
+                self._open_and_configure()
+
+        def note(fault: DeviceFault) -> None:
+            self._fault = fault
+
+        if reconnect(self._fault, reopen, stop=self._stop, stats=self._stats, event=self._event, on_attempt=note):
             self._event(f"bus on {self.bus.port_name} back after {self._fault.reconnect_attempts} attempt(s); "
                         "servos re-configured")
             self._fault = None
-            return
 
     def _cycle(self, goal: np.ndarray | None) -> None:
         bus = self.bus

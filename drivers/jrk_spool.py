@@ -32,7 +32,7 @@ A lost port (an OSError or SerialException on a read or a write: the adapter unp
 descriptor gone) or any other exception out of a cycle does not end the thread. It logs an
 event, sets ``fault`` (a :class:`DeviceFault`, which the application turns into a failsafe
 reason; ``latest()`` meanwhile ages), closes the port and reopens it with a backoff from
-``RECONNECT_FIRST_S`` doubling to ``RECONNECT_MAX_S``, checks and writes the settings again (a
+``reconnect.RECONNECT_FIRST_S`` doubling to ``RECONNECT_MAX_S``, checks and writes the settings again (a
 power-cycled Jrk has lost its RAM limits) and resumes, counting ``faults``,
 ``reconnect_attempts`` and ``reconnects`` in ``stats.extra``. Meanwhile the Jrk's serial
 timeout has stopped the motor, and it stays stopped until the application commands a duty again.
@@ -50,7 +50,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Callable
 
 import serial
@@ -58,9 +58,10 @@ import serial
 from companion.config import HardwareConfig
 from companion.errors import DeviceError, InputRejected
 from companion.ports import LinkStats
-from companion.types import DeviceFault, DeviceFaultKind, SpoolState
+from companion.types import DeviceFault, SpoolState
 
 from .encoder import REL_X, EvdevReader
+from .reconnect import lost_port_fault, reconnect
 
 log = logging.getLogger(__name__)
 
@@ -113,8 +114,6 @@ MAX_PLAUSIBLE_CURRENT_MA = 40_000  # ASM
 POLL_HZ = 250.0  # reference §8: the opening routine polls at ≈ 250 Hz
 REPLY_TIMEOUT_S = 0.05  # a 15-byte reply takes 1.3 ms at 115200 baud; the rest is scheduling slack
 START_ATTEMPTS = 3  # start-up reads are retried; a reply lost in the loop is a dropped sample
-RECONNECT_FIRST_S = 0.05  # a port error that clears at once (a glitch) costs little more than this
-RECONNECT_MAX_S = 1.0  # a re-enumerating USB adapter is back after about a second
 
 
 def crc7(data: bytes) -> int:
@@ -494,33 +493,27 @@ class JrkSpool:
                 self._event(str(exc))
 
     def _lose_port(self, exc: Exception) -> None:
-        kind = DeviceFaultKind.PORT_ERROR if isinstance(exc, (PortLost, OSError)) else DeviceFaultKind.THREAD_ERROR
-        self._fault = DeviceFault(device="spool", kind=kind, since_s=self._clock(), detail=f"{type(exc).__name__}: {exc}")
+        self._fault = lost_port_fault("spool", exc, self._clock(), (PortLost, OSError))
         self._stats.extra["faults"] += 1
-        self._event(f"port {self.link.port_name} lost ({kind.value}: {type(exc).__name__}: {exc}); reconnecting")
+        self._event(f"port {self.link.port_name} lost ({self._fault.kind.value}: {self._fault.detail}); reconnecting")
 
     def _reconnect(self) -> None:
         """Close the port, then reopen and re-configure the Jrk until it works or the spool is closed."""
-        delay_s = RECONNECT_FIRST_S
-        while not self._stop.wait(delay_s):
-            delay_s = min(2.0 * delay_s, RECONNECT_MAX_S)
-            self._stats.extra["reconnect_attempts"] += 1
-            self._fault = replace(self._fault, reconnect_attempts=self._fault.reconnect_attempts + 1)
-            try:
-                self.link.close()
-                with self._lock:
-                    self._duty_counts = None  # no motion after a reconnect until the application commands it
-                self._clear_before_drive = True
-                self._configure_jrk()
-                self._poll()
-            except Exception as exc:  # the port is still gone or the Jrk does not answer yet
-                self._event(f"reconnect attempt {self._fault.reconnect_attempts}: {type(exc).__name__}: {exc}")
-                continue
-            self._stats.extra["reconnects"] += 1
+        def reopen() -> None:
+            self.link.close()
+            with self._lock:
+                self._duty_counts = None  # no motion after a reconnect until the application commands it
+            self._clear_before_drive = True
+            self._configure_jrk()
+            self._poll()
+
+        def note(fault: DeviceFault) -> None:
+            self._fault = fault
+
+        if reconnect(self._fault, reopen, stop=self._stop, stats=self._stats, event=self._event, on_attempt=note):
             self._event(f"port {self.link.port_name} back after {self._fault.reconnect_attempts} attempt(s); "
                         "Jrk re-configured")
             self._fault = None
-            return
 
     def _command(self) -> None:
         with self._lock:
