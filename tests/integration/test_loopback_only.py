@@ -72,18 +72,18 @@ def clean_env(tmp_path) -> dict[str, str]:
 
 def test_the_parser_reads_every_destination_form():
     trace = "\n".join([
-        '123 connect(5, {sa_family=AF_INET, sin_port=htons(1510), sin_addr=inet_addr("192.168.1.100")}, 16) = -1',
+        '123 connect(5, {sa_family=AF_INET, sin_port=htons(1510), sin_addr=inet_addr("203.0.113.7")}, 16) = -1',
         '[pid 9] sendto(6, "x", 1, 0, {sa_family=AF_INET6, sin6_port=htons(1), sin6_flowinfo=htonl(0), '
         'inet_pton(AF_INET6, "::1", &sin6_addr), sin6_scope_id=0}, 28) = 1',
         'sendmsg(7, {msg_name={sa_family=AF_INET, sin_port=htons(14540), sin_addr=inet_addr("127.0.0.1")}, '
         'msg_namelen=16}, 0) = 10',
         'connect(8, {sa_family=AF_UNIX, sun_path="/run/aerograsp/control.sock"}, 110) = 0',
-        'sendto(9, "y", 1, 0, {sa_family=AF_INET6, inet_pton(AF_INET6, "::ffff:10.1.2.3", &sin6_addr)}, 28) = 1',
+        'sendto(9, "y", 1, 0, {sa_family=AF_INET6, inet_pton(AF_INET6, "::ffff:198.51.100.3", &sin6_addr)}, 28) = 1',
     ])
     destinations = socket_destinations(trace)
-    assert destinations == [("connect", "192.168.1.100"), ("sendto", "::1"), ("sendmsg", "127.0.0.1"),
-                            ("sendto", "::ffff:10.1.2.3")]
-    assert off_loopback(destinations) == [("connect", "192.168.1.100"), ("sendto", "::ffff:10.1.2.3")]
+    assert destinations == [("connect", "203.0.113.7"), ("sendto", "::1"), ("sendmsg", "127.0.0.1"),
+                            ("sendto", "::ffff:198.51.100.3")]
+    assert off_loopback(destinations) == [("connect", "203.0.113.7"), ("sendto", "::ffff:198.51.100.3")]
 
 
 def test_the_readme_command_and_doctor_contact_nothing_off_loopback(tmp_path, clean_env):

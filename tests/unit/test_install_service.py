@@ -38,13 +38,13 @@ def test_the_unit_the_rules_the_site_template_and_the_command_link(tmp_path, com
     assert "IPAddressAllow" not in dropin.replace("# ", "").split("[Service]")[1]  # loopback only
     assert re.search(r"^IPAddressDeny=any$", unit, re.M) and re.search(r"^IPAddressAllow=localhost$", unit, re.M)
 
-    site.write_text('natnet = "10.1.2.3"\nmavlink = "udpout://motive.lab:14540"\n')
+    site.write_text('natnet = "198.51.100.20"\nmavlink = "udpout://motive.lab:14540"\n')
     assert install_service(root, command=command) == 0  # a second install: new link, same site file
-    assert load_site(site).natnet == "10.1.2.3"
+    assert load_site(site).natnet == "198.51.100.20"
     assert "keep " in capsys.readouterr().out
     dropin = (root / "etc/systemd/system/aerograsp.service.d/network.conf").read_text()
     allowed = re.findall(r"^IPAddressAllow=(.+)$", dropin, re.M)
-    assert allowed == ["10.1.2.3", "239.255.42.99"]  # the Motive PC and its multicast group
+    assert allowed == ["198.51.100.20", "239.255.42.99"]  # the Motive PC and its multicast group
     assert "# motive.lab: a host name" in dropin
 
 
