@@ -247,8 +247,14 @@ def test_telemetry_arrives_in_enu_flu():
             accel = np.median([t.imu.accel_flu_m_s2 for t in samples], axis=0)
             assert accel == pytest.approx([0.0, 0.0, frames.GRAVITY_M_S2], abs=0.3)  # resting: +g along up
             assert np.all(np.abs(np.median([t.imu.gyro_flu_rad_s for t in samples], axis=0)) < 0.05)
-            assert tel.battery_v > 10.0 and tel.health_ok and not tel.in_air
+            assert tel.health_ok and not tel.in_air
             assert tel.flight_mode is FlightMode.POSITION
+            # PX4 streams BATTERY_STATUS at 0.5 Hz and the first one may pass before MAVSDK subscribed
+            for _ in range(150):
+                if math.isfinite(h.link.telemetry().battery_v):
+                    break
+                await keep_streaming(h, 0.02)
+            assert h.link.telemetry().battery_v > 10.0
 
     run(scenario())
 
