@@ -97,6 +97,9 @@ MAX_ABS_POSITION_M = 1000.0  # ASM: any capture volume is a few tens of metres
 QUATERNION_NORM_TOLERANCE = 0.01  # ASM: Motive sends unit float32 quaternions (|q| − 1 ≈ 1e-7)
 MAX_LATENCY_S = 1.0  # ASM: a frame older than this is no measurement of the present
 SEQUENCE_RESTART_FRAMES = 1000  # ASM: a frame-number jump this large is Motive restarting, not loss
+# ASM: consecutive frames far below the last before they count as a Motive restart; one old packet
+# replayed (or a stray sender) never gets there while the live stream keeps arriving
+RESTART_CONFIRM_FRAMES = 3
 
 
 # --- errors ---------------------------------------------------------------------------------------
@@ -567,6 +570,7 @@ class NatNetClient:
         self._version: tuple[int, int] | None = None
         self._latest: PoseSample | None = None
         self._last_frame_number: int | None = None
+        self._restart_candidate: tuple[int, int] | None = None  # (last frame number, frames so far)
         self._command_transport: asyncio.DatagramTransport | None = None
         self._data_transport: asyncio.DatagramTransport | None = None
         self._keepalive_task: asyncio.Task | None = None
@@ -875,17 +879,28 @@ class NatNetClient:
         return to_transmit_s + self._network_latency_s, software_s
 
     def _sequence_gap(self, frame_number: int) -> int | None:
-        """Frames missed before this one, or None for a restart; PacketRejected if repeated or late."""
+        """Frames missed before this one, or None for a restart; PacketRejected if repeated, late or
+        an unconfirmed restart."""
         last = self._last_frame_number
         if last is None:
             return 0
         step = frame_number - last
-        if abs(step) > SEQUENCE_RESTART_FRAMES:
-            return None
-        if step <= 0:
+        if step > 0:
+            self._restart_candidate = None
+            return step - 1 if step <= SEQUENCE_RESTART_FRAMES else None
+        if step >= -SEQUENCE_RESTART_FRAMES:
             raise PacketRejected("out_of_order", f"frame number = {frame_number}: must exceed the last "
                                                  f"accepted {last}")
-        return step - 1
+        candidate = self._restart_candidate
+        follows = candidate is not None and 0 < frame_number - candidate[0] <= SEQUENCE_RESTART_FRAMES
+        seen = candidate[1] + 1 if follows else 1
+        if seen < RESTART_CONFIRM_FRAMES:
+            self._restart_candidate = (frame_number, seen)
+            raise PacketRejected("restart_unconfirmed", f"frame number = {frame_number}: {-step} below the last "
+                                                        f"accepted {last}; a restart needs {RESTART_CONFIRM_FRAMES} "
+                                                        f"consecutive such frames, this is {seen}")
+        self._restart_candidate = None
+        return None
 
 
 def _is_ipv4(text: str) -> bool:

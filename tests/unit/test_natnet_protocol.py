@@ -410,9 +410,21 @@ def test_frame_number_gaps_duplicates_and_restarts():
     client.handle_datagram(message(7, rich_frame((4, 2), frame_number=5010)), SERVER)  # duplicate
     client.handle_datagram(message(7, rich_frame((4, 2), frame_number=4990)), SERVER)  # late
     assert reasons(client) == {"out_of_order": 2} and client.latest().frame_number == 5010
-    client.handle_datagram(message(7, rich_frame((4, 2), frame_number=3)), SERVER)  # Motive restarted
-    assert client.latest().frame_number == 3 and client.stats.extra["sequence_restarts"] == 1
+    for n in (3, 4, 5):  # Motive restarted: believed on the third consecutive frame
+        client.handle_datagram(message(7, rich_frame((4, 2), frame_number=n)), SERVER)
+    assert reasons(client) == {"out_of_order": 2, "restart_unconfirmed": 2}
+    assert client.latest().frame_number == 5 and client.stats.extra["sequence_restarts"] == 1
     assert client.stats.dropped == 6 and accounted(client)
+
+
+def test_an_old_frame_replayed_into_the_live_stream_is_never_a_restart():
+    client = primed_client((4, 2))
+    for n in range(5000, 5012):
+        client.handle_datagram(message(7, rich_frame((4, 2), frame_number=n)), SERVER)
+        # the same old packet again and again, and a second one counting up beside it
+        client.handle_datagram(message(7, rich_frame((4, 2), frame_number=7 + n % 2)), SERVER)
+    assert client.latest().frame_number == 5011 and client.stats.extra["sequence_restarts"] == 0
+    assert reasons(client) == {"restart_unconfirmed": 12} and accounted(client)
 
 
 def test_capture_times_never_go_backwards():
