@@ -75,6 +75,22 @@ class RunResult:
     failsafe_history: list = field(default_factory=list)
 
 
+class MocapForwarder:
+    """Hands the autopilot the estimator's newest accepted frame, each once and at most
+    MOCAP_FORWARD_HZ: never a raw or rejected frame, never a repeat."""
+
+    def __init__(self, estimator: StateEstimator, flight: FlightLink):
+        self.estimator, self.flight = estimator, flight
+        self._sent: PoseSample | None = None
+        self._sent_t_s = -math.inf
+
+    async def forward(self, t_s: float) -> None:
+        pose = self.estimator.accepted_pose
+        if pose is not None and pose is not self._sent and t_s - self._sent_t_s >= 1.0 / MOCAP_FORWARD_HZ - 1e-9:
+            self._sent, self._sent_t_s = pose, t_s
+            await self.flight.send_mocap(pose)
+
+
 class Companion:
     def __init__(self, cfg: VehicleConfig, mission: Mission | None, ports: Ports, controller: str = "adaptive",
                  log=None, progress: Callable[[dict], None] | None = None,
@@ -112,8 +128,7 @@ class Companion:
         self._takeover_land_s = math.inf
         self._refused_commands: list[str] = []  # this tick's commands a device refused: next tick's reasons
         self._refusing = False
-        self._last_mocap_sent_s = -math.inf
-        self._last_mocap_sent: PoseSample | None = None
+        self._mocap = MocapForwarder(self.estimator, ports.flight)
         self._mocap_track_counts = (0, 0)  # (tracks lost, re-acquired) already reported
         self._next_progress_s = -math.inf
         self._outcome = "completed"
@@ -179,7 +194,7 @@ class Companion:
             t = p.clock.now_s()
             tel = p.flight.telemetry()
             est = self.estimator.update(t, p.pose.latest(), tel.imu if tel is not None else None, p.arm.latest())
-            await self._forward_mocap(t)
+            await self._mocap.forward(t)
             self._estimate = est or self._estimate
             fresh_pose = est is not None and est.pose_age_s <= self.cfg.safety.pose_stale_s  # not one the gate keeps rejecting
             have = {"mocap pose": fresh_pose, "autopilot telemetry": tel is not None,
@@ -231,7 +246,7 @@ class Companion:
         # PX4 accepts OFFBOARD only once a setpoint stream is flowing
         for _ in range(2):
             await p.flight.send_setpoint(level)
-            await self._forward_mocap(p.clock.now_s())
+            await self._mocap.forward(p.clock.now_s())
             await p.clock.sleep_until(p.clock.now_s() + 1.0 / self.cfg.loop.rate_hz)
         await p.flight.start_offboard()
         self._event("offboard", {})
@@ -248,14 +263,6 @@ class Companion:
             self.log.close()
 
     # --- the tick ---------------------------------------------------------------------------
-
-    async def _forward_mocap(self, t_s: float) -> None:
-        """The estimator's newest accepted frame, each once: never a raw or rejected one, never a repeat."""
-        pose = self.estimator.accepted_pose
-        if pose is not None and pose is not self._last_mocap_sent \
-                and t_s - self._last_mocap_sent_s >= 1.0 / MOCAP_FORWARD_HZ - 1e-9:
-            self._last_mocap_sent_s, self._last_mocap_sent = t_s, pose
-            await self.ports.flight.send_mocap(pose)
 
     def _note_mocap_track(self) -> None:
         stats = self.estimator.stats
@@ -281,7 +288,7 @@ class Companion:
         joints = p.arm.latest()
         est = self.estimator.update(t_s, p.pose.latest(), tel.imu if tel is not None else None, joints)
         est = self._estimate = est or self._estimate
-        await self._forward_mocap(t_s)
+        await self._mocap.forward(t_s)
         self._note_mocap_track()
         spool = p.spool.latest()
         band_closed = spool.band_closed if spool is not None else None

@@ -27,14 +27,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .app import MOCAP_FORWARD_HZ, Companion, Ports
+from .app import MOCAP_FORWARD_HZ, Companion, MocapForwarder, Ports
 from .config import SiteConfig, VehicleConfig
 from .control_socket import serve as serve_socket
 from .errors import AerograspError, ConfigError, DeviceError, PreflightError
+from .estimation import StateEstimator
 from .flightlog import FlightLog, dumps_json_safe
 from .loop import FixedRateLoop
 from .preflight import link_age_s
 from .sdnotify import Notifier
+from .types import StateEstimate
 from .wiring import open_backend
 
 PREFLIGHT_PERIOD_S = 1.0
@@ -58,6 +60,8 @@ class _Idle:
     stack: contextlib.AsyncExitStack
     ports: Ports
     loop: FixedRateLoop
+    mocap: MocapForwarder  # the same gate as in flight: PX4 gets only what it accepted
+    estimate: StateEstimate | None = None
     task: asyncio.Task | None = None
     problems: list[str] = field(default_factory=lambda: ["not checked yet"])
     checked_t_s: float = float("nan")
@@ -143,7 +147,8 @@ class Daemon:
             await stack.aclose()
             self._busy_since = None
             raise
-        idle = _Idle(stack=stack, ports=p, loop=FixedRateLoop(p.clock, MOCAP_FORWARD_HZ, self._idle_tick))
+        idle = _Idle(stack=stack, ports=p, loop=FixedRateLoop(p.clock, MOCAP_FORWARD_HZ, self._idle_tick),
+                     mocap=MocapForwarder(StateEstimator(safety=self.cfg.safety), p.flight))
         self.idle = idle
         self._busy_since = None
         idle.task = asyncio.create_task(idle.loop.run())
@@ -156,10 +161,11 @@ class Daemon:
             await self._begin_flight(None, takeover=True)
 
     async def _idle_tick(self, t_s: float, k: int) -> bool:
-        p = self.idle.ports
-        pose = p.pose.latest()
-        if pose is not None:
-            await p.flight.send_mocap(pose)
+        p, mocap = self.idle.ports, self.idle.mocap
+        tel = p.flight.telemetry()
+        self.idle.estimate = mocap.estimator.update(t_s, p.pose.latest(), tel.imu if tel is not None else None,
+                                                    p.arm.latest())
+        await mocap.forward(t_s)
         if (k + 1) % max(1, round(PREFLIGHT_PERIOD_S * MOCAP_FORWARD_HZ)) == 0:
             problems = [f"no data from {name}" for name, ok in self._presence(p).items() if not ok]
             tel = p.flight.telemetry()
@@ -354,7 +360,8 @@ class Daemon:
         out["loop"] = {**stats.as_dict(), "measured_hz": self._rate[2]} if stats else None
         out["preflight"] = {"problems": self.idle.problems} if self.idle and not flight else None
         out["devices"] = _devices(ports, self.cfg) if ports else None
-        out["estimator"] = _estimator(flight.companion) if flight else None
+        out["estimator"] = _estimator(flight.companion.estimator, flight.companion._estimate) if flight \
+            else _estimator(self.idle.mocap.estimator, self.idle.estimate) if self.idle else None
         return out
 
     def _status_line(self, problems: list[str] | None = None) -> str:
@@ -392,12 +399,13 @@ def _devices(p: Ports, cfg: VehicleConfig) -> dict:
     }
 
 
-def _estimator(c: Companion) -> dict | None:
-    est = c._estimate
-    if est is None:
-        return None
-    return {"pose_age_s": est.pose_age_s, "pos_enu_m": [float(v) for v in est.chi[:3]],
-            "rpy_rad": [float(v) for v in est.chi[3:6]], "alpha_rad": [float(v) for v in est.chi[6:8]]}
+def _estimator(estimator: StateEstimator, est: StateEstimate | None) -> dict:
+    """The mocap gate's counts, and the newest estimate once there is one."""
+    out: dict[str, Any] = {"mocap_gate": estimator.stats.as_dict()}
+    if est is not None:
+        out.update(pose_age_s=est.pose_age_s, pos_enu_m=[float(v) for v in est.chi[:3]],
+                   rpy_rad=[float(v) for v in est.chi[3:6]], alpha_rad=[float(v) for v in est.chi[6:8]])
+    return out
 
 
 # --- the CLI's side -------------------------------------------------------------------------
@@ -487,9 +495,13 @@ def format_status(s: dict) -> str:
         fields = " · ".join(f"{k} {_fmt(v)}" for k, v in dev.items())
         lines.append(f"{name:8s} {fields}")
     est = s["estimator"]
-    if est:
+    if est and "pos_enu_m" in est:
         lines.append("estimate position " + ", ".join(f"{v:+.2f}" for v in est["pos_enu_m"]) +
                      f" m (ENU) · pose age {1000 * est['pose_age_s']:.0f} ms")
+    if est:
+        gate = est["mocap_gate"]
+        lines.append(f"mocap gate {gate['accepted']} accepted · {gate['rejected']} rejected · "
+                     f"{gate['tracks_lost']} tracks lost")
     if s["preflight"] is not None:
         problems = s["preflight"]["problems"]
         lines.append("preflight ok: ready to fly" if not problems else "preflight " + "; ".join(problems))

@@ -58,7 +58,7 @@ class Served:
             if value:
                 return value
             assert self.proc.poll() is None, f"daemon exited while waiting for {what}: {self.proc.stdout.read()}"
-        raise AssertionError(f"no {what} within {timeout_s} s")
+        raise AssertionError(f"no {what} within {timeout_s} s; last status: {self.call(cmd='status')}")
 
     def call(self, **message) -> dict:
         return request(self.sock_path, message)
@@ -78,7 +78,7 @@ class Served:
         def flying():
             s = self.call(cmd="status")
             est = s["estimator"]
-            return s if s["daemon"]["state"] == "flying" and est and est["pos_enu_m"][2] > 0.5 else None
+            return s if s["daemon"]["state"] == "flying" and est and est.get("pos_enu_m", [0, 0, 0])[2] > 0.5 else None
         return self.wait_for(flying, 15, "the vehicle at hover height")
 
     def stop(self) -> None:
@@ -243,7 +243,7 @@ def test_sigkill_then_restart_in_the_air_takes_over_into_hold_then_land_never_cl
 
             def landed():
                 s = second.call(cmd="status")
-                if s.get("estimator"):  # None until the restarted daemon has a pose
+                if "pos_enu_m" in (s.get("estimator") or {}):  # absent until the restarted daemon has a pose
                     heights.append(s["estimator"]["pos_enu_m"][2])
                 autopilot = (s.get("devices") or {}).get("autopilot") or {}
                 return s["daemon"]["state"] == "idle" and autopilot.get("armed") is False and len(heights) > 3
@@ -257,7 +257,7 @@ def test_sigkill_then_restart_in_the_air_takes_over_into_hold_then_land_never_cl
             assert kinds[0] == "takeover" and "armed" not in kinds and "offboard" not in kinds, kinds
             assert kinds[-1] == "disarmed", kinds
             assert max(heights) < heights[0] + 0.05  # never climbs: no second take-off
-            assert largest_rise_m(heights) <= 0.02  # nor after it has begun to descend
+            assert largest_rise_m(heights) <= 0.02, " ".join(f"{h:.3f}" for h in heights)  # nor after it has begun to descend
             assert heights[-1] < 0.45
         finally:
             second.stop()
