@@ -96,6 +96,8 @@ def quat_to_rotmat(q_wxyz: np.ndarray) -> np.ndarray:
 def rotmat_to_quat(rot: np.ndarray) -> np.ndarray:
     """Rotation matrix to a unit quaternion with w ≥ 0 (Shepperd's method, batch-safe)."""
     r = np.asarray(rot, dtype=float)
+    if r.ndim == 2:  # one matrix: scalar arithmetic is several times faster than numpy's
+        return _rotmat_to_quat_one(r)
     m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
     trace = m00 + m11 + m22
     candidates = np.stack(
@@ -111,6 +113,22 @@ def rotmat_to_quat(rot: np.ndarray) -> np.ndarray:
     q = np.take_along_axis(candidates, pick[..., None, None], axis=-2)[..., 0, :]
     q = quat_normalize(q)
     return np.where(q[..., :1] < 0, -q, q)
+
+
+def _rotmat_to_quat_one(r: np.ndarray) -> np.ndarray:
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = r.tolist()
+    trace = m00 + m11 + m22
+    pick = max(range(4), key=(trace, m00, m11, m22).__getitem__)  # the first of equal ones, as argmax
+    if pick == 0:
+        q = (1 + trace, m21 - m12, m02 - m20, m10 - m01)
+    elif pick == 1:
+        q = (m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20)
+    elif pick == 2:
+        q = (m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21)
+    else:
+        q = (m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22)
+    scale = (-1.0 if q[0] < 0 else 1.0) / math.sqrt(sum(c * c for c in q))
+    return np.array([c * scale for c in q])
 
 
 # --- Euler Z-Y-X ------------------------------------------------------------------------------

@@ -1,9 +1,10 @@
 """The fixed-rate loop: absolute deadlines on an injected clock, overruns counted.
 
 Tick k is due at ``t0 + k / rate_hz``. After a tick the loop sleeps until the next deadline; if
-that deadline has already passed, the tick overran: it is counted, and the loop skips ahead to
-the first deadline still in the future instead of running late ticks back to back (a late
-controller must not try to catch up with stale inputs). With the simulator's lockstep clock the
+that deadline has already passed, the tick overran: it is counted, and the loop runs at once the
+tick of the newest deadline passed, skipping (and counting) any older ones instead of running
+late ticks back to back (a late controller must not try to catch up with stale inputs). A tick
+that ends just past the next deadline so costs one late tick, not a whole period of silence. With the simulator's lockstep clock the
 deadlines are virtual and the world advances to each one, so a mission runs as fast as the CPU
 allows and is the same for the same seed.
 """
@@ -85,8 +86,8 @@ class FixedRateLoop:
             next_deadline = t0 + k * self.period_s
             if after > next_deadline:
                 self.stats.overruns += 1
-                behind = math.floor((after - t0) / self.period_s) + 1
-                self.stats.skipped_deadlines += behind - k
-                k = behind
+                newest_passed = math.floor((after - t0) / self.period_s)
+                self.stats.skipped_deadlines += newest_passed - k
+                k = newest_passed
             await self.clock.sleep_until(t0 + k * self.period_s)
         return self.stats

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import sys
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -63,6 +64,9 @@ def sim_backend(cfg: VehicleConfig, mission, seed: int, realtime: bool = False, 
     return Backend("sim", ports, truth=lambda: (world.plant.chi.copy(), world.plant.dchi.copy()), world=world)
 
 
+CONTROL_SWITCH_INTERVAL_S = 0.0005  # ASM: a tenth of the 200 Hz period
+
+
 def _driver_ports(cfg: VehicleConfig, site: SiteConfig) -> Ports:
     """Every real driver over the devices ``site`` names, on the wall clock."""
     from drivers.dynamixel_arm import DynamixelArm
@@ -75,6 +79,9 @@ def _driver_ports(cfg: VehicleConfig, site: SiteConfig) -> Ports:
     if not site.natnet_configured:
         raise ConfigError("natnet = '': no NatNet server configured for the hardware backend (set natnet in the "
                           "site file or pass --natnet HOST)")
+    # The control loop shares the interpreter with four device threads: at CPython's default 5 ms
+    # switch interval one of them can hold the GIL for a whole control period.
+    sys.setswitchinterval(CONTROL_SWITCH_INTERVAL_S)
     clock = WallClock()
     hw = cfg.hardware
     return Ports(clock=clock, pose=NatNetClient.from_site(site, hw, clock=clock.now_s),
@@ -125,7 +132,6 @@ def emulated_backend(cfg: VehicleConfig, mission, seed: int):
     """The real drivers against the device emulators, which run the plant in a separate process."""
     import json
     import subprocess
-    import sys
     import tempfile
     import time
     from pathlib import Path

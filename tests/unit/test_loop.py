@@ -41,22 +41,36 @@ def test_deadlines_are_absolute_multiples_of_the_period():
     assert [k for _, k in seen] == list(range(10))
 
 
-def test_overrun_is_counted_and_late_ticks_are_skipped_not_replayed():
+def test_overrun_runs_the_newest_passed_deadline_at_once_and_skips_the_older_ones():
+    clock = StepClock()
+    ticks = []
+
+    async def tick(t, k):
+        ticks.append((round(t, 6), k))
+        if k == 3:
+            clock.t += 0.012  # this tick takes 2.4 periods: deadlines 4 (0.020) and 5 (0.025) pass
+        return k < 8
+
+    stats = run(FixedRateLoop(clock, 200.0, tick))
+    assert stats.overruns == 1 and stats.skipped_deadlines == 1
+    assert [k for _, k in ticks] == [0, 1, 2, 3, 5, 6, 7, 8]  # 4 is never replayed
+    assert ticks[4] == (0.027, 5)  # 5 runs late, at once, on fresh inputs
+    assert ticks[5] == (0.030, 6)  # then the loop is back on the original grid
+
+
+def test_a_tick_ending_just_past_the_next_deadline_costs_no_tick():
     clock = StepClock()
     ticks = []
 
     async def tick(t, k):
         ticks.append(k)
-        if k == 3:
-            clock.t += 0.012  # this tick takes 2.4 periods
-        return k < 10
+        if k == 2:
+            clock.t += 0.0051  # a hair longer than the period
+        return k < 6
 
     stats = run(FixedRateLoop(clock, 200.0, tick))
-    assert stats.overruns == 1
-    assert stats.skipped_deadlines == 2
-    assert ticks == [0, 1, 2, 3, 6, 7, 8, 9, 10]
-    # after the overrun the loop is back on the original grid
-    assert clock.sleeps[3] == pytest.approx(0.030)
+    assert stats.overruns == 1 and stats.skipped_deadlines == 0
+    assert ticks == list(range(7))
 
 
 def test_stop_ends_the_loop():
