@@ -9,7 +9,7 @@ SIGTERM, the operator's abort) makes the next tick start a controlled landing; t
 disarmed with the log closed.
 
 A companion that starts while the vehicle is already armed and in the air (a restarted service)
-never takes off again: it takes the vehicle over into hold, then lands.
+never takes off again: it has the autopilot land it at once, or lets its landing go on.
 """
 
 from __future__ import annotations
@@ -35,10 +35,14 @@ from .ports import ArmActuator, Clock, FlightLink, PoseSource, SpoolMotor
 from .release import OpeningRoutine
 from .report import rms_per_dof
 from .safety import Failsafe, FailsafeMachine
-from .types import AttitudeSetpoint, FlightMode, OutputMode, PoseSample, Reference, StateEstimate
+from .types import AttitudeSetpoint, FlightMode, OutputMode, PoseSample, Reference, StateEstimate, VehicleTelemetry
 
 MOCAP_FORWARD_HZ = 50.0  # ODOMETRY to PX4 at 30–50 Hz [SRC: reference/mavlink-px4.md]
 FIRST_SAMPLES_TIMEOUT_S = 5.0
+# ASM: how long the autopilot's own checks may take to pass once the vision stream flows (EKF2
+# starts fusing it within about a second; a flight that follows another reopens the link)
+AUTOPILOT_SETTLE_S = 3.0
+PREFLIGHT_RETRY_S = 0.2  # PX4 streams SYS_STATUS (its health) at 5 Hz [SRC: mavlink_main.cpp]
 AUTOPILOT_TIMEOUT_S = 10.0
 TOUCHDOWN_HEIGHT_M = 0.03  # above the resting height [ASM]
 TOUCHDOWN_SPEED_M_S = 0.1  # [ASM]
@@ -125,7 +129,6 @@ class Companion:
         self._touchdown_since = math.nan
         self._spool_down_since = math.nan
         self._landing_since = math.nan
-        self._takeover_land_s = math.inf
         self._refused_commands: list[str] = []  # this tick's commands a device refused: next tick's reasons
         self._refusing = False
         self._mocap = MocapForwarder(self.estimator, ports.flight)
@@ -157,22 +160,23 @@ class Companion:
             stack.push_async_callback(p.flight.close)
             takeover = await self._preflight()
             if takeover:
-                # a vehicle this process did not launch: the autopilot holds it, then lands it on
-                # its own estimate; the companion never arms, never enters offboard, and never
-                # interrupts a landing the autopilot is already flying (a HOLD there would stop the
-                # descent and climb back to where the hold began)
+                # a vehicle this process did not launch: the autopilot lands it at once on its own
+                # estimate; the companion never arms, never enters offboard, never interrupts a
+                # landing the autopilot is already flying, and never holds first (a hold entered
+                # while the vehicle moves down dips, then climbs back to where it began)
                 mode = p.flight.telemetry().flight_mode
                 self._rest_z_m = 0.0 if math.isnan(self._rest_z_m) else self._rest_z_m
                 self.failsafe.land_now(p.clock.now_s(), "takeover after restart")
                 self._outcome = "takeover: landed"
                 self._autopilot_landing = True
                 if mode is FlightMode.LAND:
-                    why, self._takeover_land_s = "the autopilot is already landing: watch it down", math.inf
+                    why = "the autopilot is already landing: watch it down"
                 else:
-                    if mode is not FlightMode.HOLD:
-                        await p.flight.hold()
-                    why, self._takeover_land_s = "vehicle armed in the air: hold, then land", p.clock.now_s() + self.cfg.safety.hold_s
+                    why = "vehicle armed in the air: land"
                 self._event("takeover", {"why": why, "autopilot_mode": mode.value if mode is not None else None})
+                if mode is not FlightMode.LAND:
+                    await p.flight.land()
+                    self._event("autopilot land", {"why": "takeover"})
             else:
                 self.sequencer = MissionSequencer(self.mission, self._estimate.chi, vehicle=self.cfg)
                 await self._arm_and_offboard()
@@ -191,11 +195,7 @@ class Companion:
         p = self.ports
         t_end = p.clock.now_s() + FIRST_SAMPLES_TIMEOUT_S
         while True:
-            t = p.clock.now_s()
-            tel = p.flight.telemetry()
-            est = self.estimator.update(t, p.pose.latest(), tel.imu if tel is not None else None, p.arm.latest())
-            await self._mocap.forward(t)
-            self._estimate = est or self._estimate
+            t, tel, est = await self._sense_on_the_ground()
             fresh_pose = est is not None and est.pose_age_s <= self.cfg.safety.pose_stale_s  # not one the gate keeps rejecting
             have = {"mocap pose": fresh_pose, "autopilot telemetry": tel is not None,
                     "arm joints": p.arm.latest() is not None, "spool motor": p.spool.latest() is not None}
@@ -210,12 +210,29 @@ class Companion:
             # in the air, or not yet known to be on the ground (the land detector's first report
             # can trail the armed state): a vehicle this process did not arm is only ever landed
             return True
-        problems = await p.flight.preflight_problems()
-        problems += self._state_problems(self._estimate) + self._device_faults()
-        if problems:
-            raise PreflightError(problems)
+        t_settled = p.clock.now_s() + AUTOPILOT_SETTLE_S
+        while True:  # mocap keeps flowing while the autopilot's checks come good
+            problems = await p.flight.preflight_problems()
+            problems += self._state_problems(self._estimate) + self._device_faults()
+            if not problems:
+                break
+            if p.clock.now_s() >= t_settled:
+                raise PreflightError(problems)
+            t_retry = p.clock.now_s() + PREFLIGHT_RETRY_S
+            while (t := (await self._sense_on_the_ground())[0]) < t_retry:
+                await p.clock.sleep_until(t + 1.0 / self.cfg.loop.rate_hz)
         self._rest_z_m = float(self._estimate.chi[2])
         return False
+
+    async def _sense_on_the_ground(self) -> tuple[float, VehicleTelemetry | None, StateEstimate | None]:
+        """One look at every input before the flight, forwarding mocap: (time, telemetry, estimate)."""
+        p = self.ports
+        t = p.clock.now_s()
+        tel = p.flight.telemetry()
+        est = self.estimator.update(t, p.pose.latest(), tel.imu if tel is not None else None, p.arm.latest())
+        await self._mocap.forward(t)
+        self._estimate = est or self._estimate
+        return t, tel, est
 
     _first_t_s = math.nan
 
@@ -322,10 +339,6 @@ class Companion:
             ref = await self._landing_reference(t_s, est, reasons)
 
         if self._autopilot_landing:
-            if t_s >= self._takeover_land_s:
-                self._takeover_land_s = math.inf
-                self._event("autopilot land", {"why": "takeover hold ended"})
-                await p.flight.land()
             self._record(t_s, est, ref, None, None, None, spool)
             return True
 

@@ -9,7 +9,7 @@ loop stops the kicks and systemd restarts the service. SIGTERM/SIGINT land a fly
 then the daemon exits 0 with the flight log closed. A daemon that stops because of a fault (its
 devices cannot be reopened after a flight) exits with that error's non-zero code, so that
 ``Restart=on-failure`` starts it again. A daemon that finds the vehicle armed in the
-air (a restart after a crash) takes it over into hold, then lands; it never takes off by itself.
+air (a restart after a crash) has the autopilot land it at once; it never takes off by itself.
 
 With the ``sim`` backend the simulator runs at wall-clock pace, and every mission gets a fresh
 simulated world built from that mission's scene (the vehicle on the floor at its start).
@@ -36,7 +36,7 @@ from .flightlog import FlightLog, dumps_json_safe
 from .loop import FixedRateLoop
 from .preflight import link_age_s
 from .sdnotify import Notifier
-from .types import StateEstimate
+from .types import FlightMode, StateEstimate, VehicleTelemetry
 from .wiring import open_backend
 
 PREFLIGHT_PERIOD_S = 1.0
@@ -158,6 +158,7 @@ class Daemon:
             await asyncio.sleep(0.05)
         tel = p.flight.telemetry()
         if tel is not None and tel.armed and tel.in_air:
+            await self._land_for_takeover(p, tel)
             await self._begin_flight(None, takeover=True)
 
     async def _idle_tick(self, t_s: float, k: int) -> bool:
@@ -171,6 +172,7 @@ class Daemon:
             tel = p.flight.telemetry()
             if tel is not None:
                 if tel.armed and tel.in_air and self.flight is None and self._busy_since is None:
+                    await self._land_for_takeover(p, tel)
                     asyncio.get_running_loop().create_task(self._begin_flight(None, takeover=True))
                     return False
                 problems += await p.flight.preflight_problems()
@@ -198,6 +200,19 @@ class Daemon:
         self._ticks_before += idle.loop.stats.ticks
         await idle.stack.aclose()
 
+    async def _land_for_takeover(self, p: Ports, tel: VehicleTelemetry) -> None:
+        """A vehicle armed in the air that this process did not launch: the autopilot lands it now,
+        over the link already up (the takeover flight's own link takes seconds to come up, and a
+        hold meanwhile dips and climbs back); a landing already under way goes on."""
+        if tel.flight_mode is FlightMode.LAND:
+            return
+        try:
+            await p.flight.land()
+        except DeviceError as exc:  # the takeover flight commands it again
+            self._say(f"takeover: LAND refused ({exc}); the takeover flight tries again")
+        else:
+            self._say("takeover: vehicle armed in the air, LAND commanded")
+
     # --- flights ----------------------------------------------------------------------------
 
     async def _begin_flight(self, mission, takeover: bool = False) -> _Flight:
@@ -222,7 +237,7 @@ class Daemon:
         except BaseException:
             self._busy_since = None
             raise
-        self._say(f"{'takeover: vehicle armed in the air, hold then land' if takeover else 'start ' + name} "
+        self._say(f"{'takeover: vehicle armed in the air, the autopilot lands it' if takeover else 'start ' + name} "
                   f"(run directory {run_dir})")
         self.notifier.status(self._status_line())
         return flight

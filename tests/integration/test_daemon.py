@@ -58,7 +58,8 @@ class Served:
             if value:
                 return value
             assert self.proc.poll() is None, f"daemon exited while waiting for {what}: {self.proc.stdout.read()}"
-        raise AssertionError(f"no {what} within {timeout_s} s; last status: {self.call(cmd='status')}")
+        raise AssertionError(f"no {what} within {timeout_s} s; last status: {self.call(cmd='status')}; "
+                             f"logs: {self.call(cmd='logs', lines=40)}")
 
     def call(self, **message) -> dict:
         return request(self.sock_path, message)
@@ -201,18 +202,19 @@ def test_a_takeover_never_interrupts_a_landing_the_autopilot_flies():
     assert largest_rise_m(heights) <= 0.02
 
 
-def test_restart_with_vehicle_in_the_air_takes_over_into_hold_then_lands_never_climbs():
+def test_restart_with_vehicle_in_the_air_takes_over_and_lands_at_once_never_climbs():
     result, heights, sent, world = takeover_in_sim(FlightMode.HOLD)  # PX4's offboard-loss action after the daemon died
     kinds = [k for _, k, _ in result.events]
     assert kinds[0] == "takeover" and "armed" not in kinds and "offboard" not in kinds
-    assert sent == ["land"]  # already holding: no second HOLD, then LAND after safety.hold_s
+    assert sent == ["land"]  # no HOLD of its own, and no waiting in PX4's: a hold dips and climbs back
+    assert kinds[1] == "autopilot land" and result.events[1][0] - result.events[0][0] < 0.01
     assert result.outcome == "takeover: landed" and not world.commander.armed
     assert max(heights) < 1.0 + 0.05  # never climbs: no second take-off
     assert heights[-1] < 0.4
     assert largest_rise_m(heights) <= 0.02
 
 
-def test_sigkill_then_restart_in_the_air_takes_over_into_hold_then_land_never_climbs(tmp_path):
+def test_sigkill_then_restart_in_the_air_takes_over_and_lands_never_climbs(tmp_path):
     """The emulators (a separate process, like the real vehicle) outlive a SIGKILLed daemon; the
     restarted daemon finds the vehicle armed in the air and lands it without climbing."""
     endpoints_path = tmp_path / "endpoints.json"
@@ -257,7 +259,9 @@ def test_sigkill_then_restart_in_the_air_takes_over_into_hold_then_land_never_cl
             assert kinds[0] == "takeover" and "armed" not in kinds and "offboard" not in kinds, kinds
             assert kinds[-1] == "disarmed", kinds
             assert max(heights) < heights[0] + 0.05  # never climbs: no second take-off
-            assert largest_rise_m(heights) <= 0.02, " ".join(f"{h:.3f}" for h in heights)  # nor after it has begun to descend
+            # nor after it has begun to descend (in the air: at touchdown the estimate rebounds off the floor)
+            airborne = [h for h in heights if h > heights[-1] + 0.05]
+            assert largest_rise_m(airborne) <= 0.02, " ".join(f"{h:.3f}" for h in heights)
             assert heights[-1] < 0.45
         finally:
             second.stop()
