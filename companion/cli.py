@@ -120,7 +120,11 @@ def _add_service_parsers(sub) -> None:
             cmd.add_argument("--yes", action="store_true", help="do not ask for confirmation")
         if name == "logs":
             cmd.add_argument("--lines", type=int, default=50, help="how many lines (1…1000)")
-    ins = sub.add_parser("install-service", help="install the systemd unit and the udev rules")
+    land = sub.add_parser("land", help="have the autopilot land the vehicle now, without the daemon "
+                                       "(the service's last resort when it cannot restart)")
+    land.add_argument("--config", type=Path, help="vehicle config TOML (default: the shipped S-650)")
+    _add_endpoint_options(land)
+    ins = sub.add_parser("install-service", help="install the systemd units and the udev rules")
     ins.add_argument("--root", type=Path, default=Path("/"), help="install below this root (for packaging and tests)")
     ins.add_argument("--dry-run", action="store_true", help="print what would be done, change nothing")
 
@@ -204,6 +208,9 @@ def _dispatch(args: argparse.Namespace) -> tuple[int, object]:
     if args.command == "serve":
         from .daemon import serve_command
         return serve_command(args), None
+    if args.command == "land":
+        from .daemon import land_command
+        return land_command(args), None
     if args.command in ("status", "start", "abort", "kill", "logs"):
         from .daemon import client_command
         return client_command(args), None

@@ -442,6 +442,44 @@ def serve_command(args) -> int:
     return asyncio.run(daemon.run())
 
 
+LAND_TELEMETRY_WAIT_S = 3.0  # PX4 sends HEARTBEAT at 1 Hz and EXTENDED_SYS_STATE at 5 Hz [SRC: mavlink_main.cpp]
+
+
+async def land_now(cfg: VehicleConfig, site: SiteConfig) -> str:
+    """Have the autopilot land the vehicle, straight over the site's MAVLink link, without the
+    daemon: what the service unit runs when its restarts are exhausted (a PX4 set to hold on
+    offboard loss would otherwise hover until the battery is flat). Says what it found and did."""
+    from drivers.mavsdk_link import MavsdkLink
+
+    from .loop import WallClock
+
+    clock = WallClock()
+    link = MavsdkLink(cfg, clock, site.mavlink)
+    await link.start(timeout_s=AUTOPILOT_TIMEOUT_S)
+    try:
+        t_end = clock.now_s() + LAND_TELEMETRY_WAIT_S
+        while (tel := link.telemetry()) is None and clock.now_s() < t_end:
+            await asyncio.sleep(0.05)
+        if tel is None:
+            raise DeviceError(f"land: no telemetry from the autopilot on {site.mavlink} within "
+                              f"{LAND_TELEMETRY_WAIT_S:g} s")
+        if not tel.armed:
+            return "disarmed: nothing to land"
+        if tel.flight_mode is FlightMode.LAND:
+            return "the autopilot is already landing"
+        await link.land()
+        return f"LAND commanded (was {tel.flight_mode.value}, {'in the air' if tel.in_air else 'on the ground'})"
+    finally:
+        await link.close()
+
+
+def land_command(args) -> int:
+    from .config import load_vehicle
+
+    print(f"aerograsp land: {asyncio.run(land_now(load_vehicle(args.config), args.site_config))}", flush=True)
+    return 0
+
+
 def client_command(args) -> int:
     """status, start, abort, kill, logs: one request to the daemon, the reply printed."""
     import json
@@ -534,7 +572,8 @@ def _fmt(v: Any) -> str:
 SERVICE_USER = "aerograsp"
 SERVICE_GROUPS = ("dialout", "input")  # the serial adapters and UART; the encoder and band-switch input devices
 SITE_TEMPLATE = "site.toml"
-SERVICE_FILES = (("aerograsp.service", "etc/systemd/system"), ("99-aerograsp.rules", "etc/udev/rules.d"))
+SERVICE_FILES = (("aerograsp.service", "etc/systemd/system"), ("aerograsp-land.service", "etc/systemd/system"),
+                 ("99-aerograsp.rules", "etc/udev/rules.d"))
 COMMAND_LINK = Path("usr/local/bin/aerograsp")  # so that `sudo -u aerograsp aerograsp status` finds the venv's command
 SERVICE_COMMANDS = (
     f"getent passwd {SERVICE_USER} >/dev/null && usermod -aG {','.join(SERVICE_GROUPS)} {SERVICE_USER} || "
@@ -565,13 +604,15 @@ def installed_command() -> Path:
 
 
 def render_unit(text: str, command: Path) -> str:
-    """The unit with ExecStart pointing at ``command``, wherever this installation lives."""
-    lines = [f"ExecStart={command} serve --backend hardware" if line.startswith("ExecStart=") else line
+    """The unit with ExecStart's program pointing at ``command``, wherever this installation lives."""
+    lines = [f"ExecStart={command} {line.split(None, 1)[1]}" if line.startswith("ExecStart=") else line
              for line in text.splitlines()]
     return "\n".join(lines) + "\n"
 
 
-NETWORK_DROPIN = Path("etc/systemd/system/aerograsp.service.d/network.conf")
+# the flight service and its landing fallback reach the same hosts
+NETWORK_DROPINS = tuple(Path(f"etc/systemd/system/{unit}.d/network.conf")
+                        for unit in ("aerograsp.service", "aerograsp-land.service"))
 
 
 def network_dropin(site: SiteConfig) -> str:
@@ -640,15 +681,15 @@ def install_service(root: Path = Path("/"), *, dry_run: bool = False, source_dir
             site.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(source_dir / SITE_TEMPLATE, site)
             site.chmod(0o644)
-    dropin = root / NETWORK_DROPIN
     site_source = site if site.exists() else source_dir / SITE_TEMPLATE
-    print(f"{verb} {dropin} (what the service may reach beside loopback, from {site_source})")
-    if not dry_run:
-        from .config import load_site
+    for dropin in (root / path for path in NETWORK_DROPINS):
+        print(f"{verb} {dropin} (what the unit may reach beside loopback, from {site_source})")
+        if not dry_run:
+            from .config import load_site
 
-        dropin.parent.mkdir(parents=True, exist_ok=True)
-        dropin.write_text(network_dropin(load_site(site_source)), encoding="utf-8")
-        dropin.chmod(0o644)
+            dropin.parent.mkdir(parents=True, exist_ok=True)
+            dropin.write_text(network_dropin(load_site(site_source)), encoding="utf-8")
+            dropin.chmod(0o644)
     print(f"{'would link' if dry_run else 'link'} {link} -> {command}")
     if not dry_run:
         link.parent.mkdir(parents=True, exist_ok=True)

@@ -435,3 +435,28 @@ def world_pose(world, lock, clock) -> PoseSample:
     with lock:
         pos, q = world.true_pose()
     return PoseSample(t_s=clock.now_s(), pos_enu_m=pos, q_wxyz=q)
+
+
+def test_land_now_lands_a_holding_vehicle_and_leaves_a_landing_or_a_disarmed_one_alone():
+    """`aerograsp land`, the unit's last resort once the service cannot restart: over the link alone."""
+    from companion.config import SiteConfig
+    from companion.daemon import land_now
+
+    cfg = vehicle_config()
+
+    def airborne(mode):
+        world = SimWorld(cfg, Scene(start_pos_enu_m=(0.0, 0.0, 1.0)), seed=3)
+        world.commander.armed, world.commander.took_off = True, True
+        world.commander.set_mode(mode)
+        return world
+
+    for world, said, mode_after in ((airborne(FlightMode.HOLD), "LAND commanded (was hold, in the air)", FlightMode.LAND),
+                                    (airborne(FlightMode.LAND), "the autopilot is already landing", FlightMode.LAND),
+                                    (SimWorld(cfg, Scene(), seed=3), "disarmed: nothing to land", FlightMode.POSITION)):
+        with Px4Emulator(world) as emulator:
+            assert run(land_now(cfg, SiteConfig(mavlink=emulator.url))) == said
+            commands = [c.command for c in list(emulator.commands)]
+            assert world.commander.mode is mode_after
+        assert emulator.error is None
+        landing_commands = [c for c in commands if c in (21, 176)]  # MAV_CMD_NAV_LAND, DO_SET_MODE
+        assert len(landing_commands) == (1 if said.startswith("LAND") else 0)

@@ -28,6 +28,11 @@ def test_the_unit_the_rules_the_site_template_and_the_command_link(tmp_path, com
     unit = (root / "etc/systemd/system/aerograsp.service").read_text()
     assert re.search(rf"^ExecStart={re.escape(str(command))} serve --backend hardware$", unit, re.M)
     assert re.search(r"^SupplementaryGroups=dialout input$", unit, re.M)
+    # restarts exhausted: the landing fallback runs this installation's `land`
+    assert re.search(r"^OnFailure=aerograsp-land.service$", unit, re.M)
+    land = (root / "etc/systemd/system/aerograsp-land.service").read_text()
+    assert re.search(rf"^ExecStart={re.escape(str(command))} land$", land, re.M)
+    assert re.search(r"^Type=oneshot$", land, re.M) and re.search(r"^User=aerograsp$", land, re.M)
     assert (root / "etc/udev/rules.d/99-aerograsp.rules").is_file()
     assert (root / "usr/local/bin/aerograsp").resolve() == command.resolve()
     site = root / "etc/aerograsp/site.toml"
@@ -46,6 +51,7 @@ def test_the_unit_the_rules_the_site_template_and_the_command_link(tmp_path, com
     allowed = re.findall(r"^IPAddressAllow=(.+)$", dropin, re.M)
     assert allowed == ["198.51.100.20", "239.255.42.99"]  # the Motive PC and its multicast group
     assert "# motive.lab: a host name" in dropin
+    assert (root / "etc/systemd/system/aerograsp-land.service.d/network.conf").read_text() == dropin
 
 
 def test_the_service_user_gets_the_groups_the_rules_ask_for():
