@@ -341,6 +341,13 @@ def vehicle_file(directory: Path, label: str, shipped: tuple[tuple[str, str], ..
     return path
 
 
+def hover_flight(directory: Path, hold_s: float, label: str = "",
+                 shipped: tuple[tuple[str, str], ...] = ()) -> tuple[Path, VehicleConfig, Path]:
+    """(vehicle file, its config, hover mission file) of one scorecard flight in ``directory``."""
+    vehicle = vehicle_file(directory, label, shipped)
+    return vehicle, load_vehicle(vehicle), hover_mission(directory, hold_s)
+
+
 SHIPPED_STALL_GUARD = (("loop", "stall_timeout_s"),)
 SHIPPED_SERVO_WATCHDOG = (("hardware", "dynamixel_watchdog_s"),)
 
@@ -409,6 +416,11 @@ class EmulatorHost:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._threads: list[threading.Thread] = []
+
+    @classmethod
+    def for_mission(cls, cfg: VehicleConfig, mission_path: Path, seed: int,
+                    px4_params: dict[str, float] | None = None) -> "EmulatorHost":
+        return cls(cfg, load_mission(mission_path, vehicle=cfg), seed, px4_params)
 
     def __enter__(self) -> "EmulatorHost":
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # what `aerograsp emulate` sets for its device threads
@@ -616,10 +628,12 @@ class Process:
         self.stop()
 
 
-def fly(host: EmulatorHost, directory: Path, mission: Path, vehicle: Path | None) -> tuple[Process, Path]:
-    """``aerograsp run MISSION --backend hardware`` against the host's emulators; (process, run dir)."""
+def fly(host: EmulatorHost, directory: Path, mission: Path, vehicle: Path | None,
+        site: Path | None = None) -> tuple[Process, Path]:
+    """``aerograsp run MISSION --backend hardware`` against the host's emulators (or the devices
+    ``site`` names); (process, run dir)."""
     out = directory / "run"
-    site = host.site_file(directory / "site.toml")
+    site = site or host.site_file(directory / "site.toml")
     args = ["run", str(mission), "--backend", "hardware", "--site", str(site), "--out", str(out),
             "--json", str(directory / "summary.json")]
     if vehicle is not None:
@@ -718,7 +732,7 @@ def _long_hover(run: Run, hold_s: float, attempt: int) -> LongHover:
     directory = run.scratch(f"long-hover-{attempt}")
     cfg = load_vehicle()
     mission = hover_mission(directory, hold_s)
-    with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed) as host:
+    with EmulatorHost.for_mission(cfg, mission, run.seed) as host:
         process, out = fly(host, directory, mission, vehicle=None)
         with process:
             outcome = process.flight_over(out, hold_s + 2 * COMPANION_START_S)
@@ -834,10 +848,8 @@ def _blocked_loop(run: Run, attempt: int) -> Result:
     import multiprocessing
 
     directory = run.scratch(f"S2-{attempt}")
-    vehicle = vehicle_file(directory, "shipped stall guard", SHIPPED_STALL_GUARD)
-    cfg = load_vehicle(vehicle)
-    mission = hover_mission(directory, 8.0)
-    with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed) as host:
+    vehicle, cfg, mission = hover_flight(directory, 8.0, "shipped stall guard", SHIPPED_STALL_GUARD)
+    with EmulatorHost.for_mission(cfg, mission, run.seed) as host:
         site = host.site_file(directory / "site.toml")
         context = multiprocessing.get_context("spawn")  # a fresh interpreter, as `aerograsp run` would be
         receiver, sender = context.Pipe(duplex=False)
@@ -876,10 +888,8 @@ def s3_sigkill(run: Run) -> Result:
 
 def _sigkill(run: Run, attempt: int) -> Result:
     directory = run.scratch(f"S3-{attempt}")
-    vehicle = vehicle_file(directory, "")
-    cfg = load_vehicle(vehicle)
-    mission = hover_mission(directory, 10.0)
-    with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed) as host:
+    vehicle, cfg, mission = hover_flight(directory, 10.0)
+    with EmulatorHost.for_mission(cfg, mission, run.seed) as host:
         process, _ = fly(host, directory, mission, vehicle)
         with process:
             host.hold_started(companion=process)
@@ -926,10 +936,8 @@ def _gap_flight(run: Run, name: str, gaps: tuple[tuple[float, float], ...], hold
                 attempt: int) -> list[GapOutcome]:
     """One flight with mocap gaps ``(seconds into the hold, length)``."""
     directory = run.scratch(f"S4-{name}-{attempt}")
-    vehicle = vehicle_file(directory, "")
-    cfg = load_vehicle(vehicle)
-    mission = hover_mission(directory, hold_s)
-    with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed) as host:
+    vehicle, cfg, mission = hover_flight(directory, hold_s)
+    with EmulatorHost.for_mission(cfg, mission, run.seed) as host:
         process, out = fly(host, directory, mission, vehicle)
         with process:
             hold_start = host.hold_started(companion=process)
@@ -1074,12 +1082,10 @@ def s5_invalid_frames(run: Run) -> Result:
 
 def _invalid_frames(run: Run, attempt: int) -> Result:
     directory = run.scratch(f"S5-{attempt}")
-    vehicle = vehicle_file(directory, "")
-    cfg = load_vehicle(vehicle)
     inject_s = S5_FRAMES / (1 + len(PER_TICK)) * S5_TICK_S
-    mission = hover_mission(directory, inject_s + 2 * SETTLE_S + 2.0)
+    vehicle, cfg, mission = hover_flight(directory, inject_s + 2 * SETTLE_S + 2.0)
     sent = {kind: 0 for kind in INVALID_KINDS}
-    with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed) as host:
+    with EmulatorHost.for_mission(cfg, mission, run.seed) as host:
         process, out = fly(host, directory, mission, vehicle)
         with process:
             host.hold_started(companion=process)
@@ -1421,10 +1427,8 @@ def _mavlink_hygiene(run: Run, attempt: int) -> Result:
     import multiprocessing
 
     directory = run.scratch(f"S7-{attempt}")
-    vehicle = vehicle_file(directory, "")
-    cfg = load_vehicle(vehicle)
-    mission = hover_mission(directory, 6.0)
-    with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed) as host:
+    vehicle, cfg, mission = hover_flight(directory, 6.0)
+    with EmulatorHost.for_mission(cfg, mission, run.seed) as host:
         site = host.site_file(directory / "site.toml")
         params_before, counters0 = _vehicle_params(host), dataclasses.replace(host.px4.counters)
         context = multiprocessing.get_context("spawn")  # a fresh interpreter, as `aerograsp run` would be
@@ -1861,15 +1865,11 @@ def s10_arm_serial_lost(run: Run) -> Result:
 
 def _arm_serial_lost(run: Run, attempt: int) -> Result:
     directory = run.scratch(f"S10-{attempt}")
-    vehicle = vehicle_file(directory, "shipped servo watchdog", SHIPPED_SERVO_WATCHDOG)
-    cfg = load_vehicle(vehicle)
-    mission = hover_mission(directory, 8.0)
-    with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed) as host, \
+    vehicle, cfg, mission = hover_flight(directory, 8.0, "shipped servo watchdog", SHIPPED_SERVO_WATCHDOG)
+    with EmulatorHost.for_mission(cfg, mission, run.seed) as host, \
             UsbCable(host.endpoints["dynamixel"]) as cable:
-        site = host.site_file(directory / "site.toml", dynamixel=cable.port_path)
-        out = directory / "run"
-        process = Process(["run", str(mission), "--backend", "hardware", "--site", str(site), "--out", str(out),
-                           "--vehicle", str(vehicle)], directory / "output.txt")
+        process, out = fly(host, directory, mission, vehicle,
+                           site=host.site_file(directory / "site.toml", dynamixel=cable.port_path))
         with process:
             host.hold_started(companion=process)
             servos = [host.vehicle.dynamixel.servo(i) for i in host.vehicle.dynamixel.joint_ids]
@@ -1958,10 +1958,8 @@ def _climb_m(states: list[VehicleState]) -> float:
 
 def _restart_trial(run: Run, name: str, stop_first_s: float, attempt: int) -> dict:
     directory = run.scratch(f"S12-{name}-{attempt}")
-    vehicle = vehicle_file(directory, "")
-    cfg = load_vehicle(vehicle)
-    mission = hover_mission(directory, 30.0)
-    with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed, px4_params={"COM_OBL_RC_ACT": 5.0}) as host:
+    vehicle, cfg, mission = hover_flight(directory, 30.0)
+    with EmulatorHost.for_mission(cfg, mission, run.seed, px4_params={"COM_OBL_RC_ACT": 5.0}) as host:
         first = Daemon(host, directory / "first", vehicle)
         with first.process:
             first.ready()
@@ -2009,10 +2007,8 @@ def s12_restart(run: Run) -> Result:
 
 def _sigterm_trial(run: Run, k: int, attempt: int) -> dict:
     directory = run.scratch(f"S13-{k}-{attempt}")
-    vehicle = vehicle_file(directory, "")
-    cfg = load_vehicle(vehicle)
-    mission = hover_mission(directory, 20.0)
-    with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed + k) as host:
+    vehicle, cfg, mission = hover_flight(directory, 20.0)
+    with EmulatorHost.for_mission(cfg, mission, run.seed + k) as host:
         daemon = Daemon(host, directory / "daemon", vehicle)
         with daemon.process:
             daemon.ready()
@@ -2044,10 +2040,8 @@ S14_HOLD_S = 3.0
 
 def _sigkill_log_trial(run: Run, k: int, delay_s: float, attempt: int) -> dict:
     directory = run.scratch(f"S14-{k}-{attempt}")
-    vehicle = vehicle_file(directory, "")
-    cfg = load_vehicle(vehicle)
-    mission = hover_mission(directory, S14_HOLD_S)
-    with EmulatorHost(cfg, load_mission(mission, vehicle=cfg), run.seed + k) as host:
+    vehicle, cfg, mission = hover_flight(directory, S14_HOLD_S)
+    with EmulatorHost.for_mission(cfg, mission, run.seed + k) as host:
         process, out = fly(host, directory, mission, vehicle)
         with process:
             host.wait_for(lambda s: s.armed, COMPANION_START_S, "arming", process, NotReached)
