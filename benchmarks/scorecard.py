@@ -85,8 +85,8 @@ What each item does, exactly:
       and ending with ``disarmed``.
 * S14 ``aerograsp run`` SIGKILLed at a random instant from 0.5 s after arming to the landing, 10
       times (``--quick``: 3). Pass: every flight log reads, and its last tick is ≤ 1 s before the kill.
-* S15 The first 137 s of S1's hold, shipped vehicle; the tick interval is the gap between
-      successive ticks' times in the flight log. Pass: no failsafe in those 137 s, and the p99 tick
+* S15 The first 137 s (``--quick``: 60 s) of S1's hold, shipped vehicle; the tick interval is the gap
+      between successive ticks' times in the flight log. Pass: no failsafe in that time, and the p99 tick
       interval within 5 ms of the 5 ms period (the aim ≤ 5 ms read as the p99 excess over the
       period: intervals average their period, so "≤ 5 ms" of the interval itself needs no jitter).
 
@@ -230,11 +230,11 @@ class Scale:
     fuzz_datagrams: int  # S6
     sigterm_trials: int  # S13
     sigkill_trials: int  # S14
+    timing_hover_s: float  # S15: the audit's 137 s hover at full scale; at the CI scale S1's
 
 
-QUICK = Scale(True, 60.0, 20_000, 2, 3)
-FULL = Scale(False, 600.0, 100_000, 5, 10)
-S15_HOVER_S = 137.0
+QUICK = Scale(True, 60.0, 20_000, 2, 3, 60.0)
+FULL = Scale(False, 600.0, 100_000, 5, 10, 137.0)
 
 
 @dataclass
@@ -716,7 +716,7 @@ class LongHover:
 def long_hover(run: Run) -> LongHover:
     """The one hover S1 and S15 share (flown for the longer of the two): flown once, or failed once."""
     if "long_hover" not in run.shared:
-        hold_s = max([run.scale.hover_s] * ("S1" in run.selected) + [S15_HOVER_S] * ("S15" in run.selected))
+        hold_s = max([run.scale.hover_s] * ("S1" in run.selected) + [run.scale.timing_hover_s] * ("S15" in run.selected))
         try:
             hover, unreached = until_reached(lambda k: _long_hover(run, hold_s, k))
             hover.unreached = unreached
@@ -773,7 +773,7 @@ def s1_setpoint_stream(run: Run) -> Result:
 def s15_loop_timing(run: Run) -> Result:
     hover = long_hover(run)
     period = 1.0 / load_vehicle().loop.rate_hz
-    end = min(hover.hold_end_s, hover.hold_start_s + S15_HOVER_S)
+    end = min(hover.hold_end_s, hover.hold_start_s + run.scale.timing_hover_s)
     ticks = hover.tick_times + hover.offset_s
     ticks = ticks[(ticks >= hover.hold_start_s) & (ticks <= end)]
     intervals = np.diff(ticks)
@@ -781,11 +781,11 @@ def s15_loop_timing(run: Run) -> Result:
     worst = float(intervals.max()) if intervals.size else math.nan
     failsafes = [f for f in hover.failsafes if hover.hold_start_s <= f[0] <= end]
     lasted = end - hover.hold_start_s
-    passed = not failsafes and lasted >= S15_HOVER_S - 0.1 and p99 - period <= 0.005
+    passed = not failsafes and lasted >= run.scale.timing_hover_s - 0.1 and p99 - period <= 0.005
     reasons = sorted({f"{f[1]}: {f[2]}" for f in failsafes})
     return Result(passed, f"tick interval p50 {1000 * p50:.1f} / p99 {1000 * p99:.1f} / max {1000 * worst:.0f} ms over "
                           f"{lasted:.0f} s (period {1000 * period:g} ms), {len(failsafes)} failsafes (shipped vehicle)"
-                          f"{hover.cut_short(S15_HOVER_S)}",
+                          f"{hover.cut_short(run.scale.timing_hover_s)}",
                   {"hold_s": round(lasted, 1), "ticks": int(ticks.size), "p50_ms": round(1000 * p50, 2),
                    "p99_ms": round(1000 * p99, 2), "max_ms": round(1000 * worst, 1),
                    "over_2_periods": int(np.sum(intervals > 2 * period)), "failsafes": len(failsafes),

@@ -277,6 +277,7 @@ class MavsdkLink:
         self._mode: FlightMode | None = None
         self._in_air = False
         self._commanded = False  # this link sent the vehicle a command (arm, mode, kill)
+        self._land_accepted = False  # its last command was a LAND the autopilot accepted
         self._imu: ImuSample | None = None
         self._battery_v = math.nan
         self._health = None
@@ -337,7 +338,7 @@ class MavsdkLink:
             # under way is left alone.
             if self._offboard_active and not self._guard.tripped:
                 await self._close_step("stop offboard", self._offboard.stop)
-            if self._armed and self._commanded and self._mode is not FlightMode.LAND:
+            if self._armed and self._commanded and self._mode is not FlightMode.LAND and not self._land_accepted:
                 await self._close_step("land" if self._in_air else "disarm",
                                        self._action.land if self._in_air else self._action.disarm)
             self._executor.shutdown(wait=True)
@@ -555,13 +556,14 @@ class MavsdkLink:
         return await asyncio.get_running_loop().run_in_executor(self._executor, call, *args)
 
     async def _command(self, what: str, call: Callable[[], object]) -> None:
-        self._commanded = True
+        self._commanded, self._land_accepted = True, False
         try:
             await self._run(call)
         except MavsdkError as exc:
             result = getattr(exc, "result", None)
             raise DeviceError(f"{what}: the autopilot on {self.url} answered "
                               f"{result.name if result is not None else exc}") from None
+        self._land_accepted = what == "land"  # the heartbeat may not show LAND yet: no second one on close
 
     def _guard_hold(self) -> None:
         try:

@@ -1,7 +1,6 @@
-"""The reliability scorecard (benchmarks/scorecard.py) at its CI scale, on the items that stand on
-what is fixed today: the NatNet fuzz (S6), MAVLink hygiene (S7), mission rejection (S8), arm
-command bounds (S9) and the PX4 parameter audit (S11). Each must pass with the counts that make it
-a pass; the JSON must carry every item, its verdict, its one-line figure and its counts."""
+"""The reliability scorecard (benchmarks/scorecard.py) at its CI scale, every item: each must pass
+with the counts that make it a pass; the JSON must carry every item, its verdict, its one-line
+figure and its counts. This is where CI runs the scorecard."""
 
 import json
 import subprocess
@@ -12,17 +11,17 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 SCORECARD = ROOT / "benchmarks" / "scorecard.py"
-ITEMS = ("S6", "S7", "S8", "S9", "S11")
+ITEMS = tuple(f"S{k}" for k in range(1, 16))
+SCORECARD_LIMIT_S = 480  # the quick scale aims at 5 min on 2 cores; a loaded CI host gets some slack
 
-pytestmark = pytest.mark.timeout(280)
+pytestmark = pytest.mark.timeout(SCORECARD_LIMIT_S + 30)
 
 
 @pytest.fixture(scope="module")
 def scorecard(tmp_path_factory):
     out = tmp_path_factory.mktemp("scorecard") / "scorecard.json"
-    # one item after the other: the arm's bench (S9) beside a flight (S7) is the load that makes servos answer late
-    run = subprocess.run([sys.executable, str(SCORECARD), "--quick", "--json", str(out), "--only", ",".join(ITEMS),
-                          "--jobs", "1"], capture_output=True, text=True, timeout=270, cwd=ROOT)
+    run = subprocess.run([sys.executable, str(SCORECARD), "--quick", "--json", str(out)],
+                         capture_output=True, text=True, timeout=SCORECARD_LIMIT_S, cwd=ROOT)
     return run, json.loads(out.read_text())
 
 
@@ -39,11 +38,20 @@ def test_the_json_holds_every_item_with_its_verdict_figure_and_counts(scorecard)
         assert any(line.split()[:2] == [item, card["items"][item]["verdict"].upper()] for line in run.stdout.splitlines())
 
 
-def test_the_items_fixed_today_pass_with_the_counts_that_make_them_pass(scorecard):
+def test_every_item_passes_with_the_counts_that_make_it_pass(scorecard):
     run, card = scorecard
     items = card["items"]
-    assert all(items[item]["verdict"] == "pass" for item in ITEMS), {i: items[i]["figure"] for i in ITEMS}
+    failed = {i: items[i]["figure"] for i in ITEMS if items[i]["verdict"] != "pass"}
+    assert not failed, failed
     assert run.returncode == 0
+
+    stream = items["S1"]["counts"]
+    assert stream["fewest_per_1s_window"] >= 150 and stream["longest_gap_ms"] < 100 and stream["hold_s"] >= 59.9
+    assert items["S2"]["counts"]["latency_ms"] < 300
+    for trial in items["S12"]["counts"].values():
+        assert trial["takeover"] and trial["climb_m"] <= 0.02 and trial["arming_after_restart"] == 0
+    timing = items["S15"]["counts"]
+    assert timing["failsafes"] == 0 and timing["p99_ms"] <= 10.0
 
     fuzz = items["S6"]["counts"]  # the client itself took the 20k (to its count's 1 %): what the socket dropped went again
     assert fuzz["handled"] >= 19_800 and fuzz["escaped"] == 0 and fuzz["decoder_faults"] == 0 and fuzz["alive_after"]
