@@ -20,7 +20,8 @@ pytestmark = pytest.mark.timeout(SCORECARD_LIMIT_S + 30)
 @pytest.fixture(scope="module")
 def scorecard(tmp_path_factory):
     out = tmp_path_factory.mktemp("scorecard") / "scorecard.json"
-    run = subprocess.run([sys.executable, str(SCORECARD), "--quick", "--json", str(out)],
+    # one item after the other: the arm's bench (S9) beside a flight is the load that makes servos answer late
+    run = subprocess.run([sys.executable, str(SCORECARD), "--quick", "--json", str(out), "--jobs", "1"],
                          capture_output=True, text=True, timeout=SCORECARD_LIMIT_S, cwd=ROOT)
     return run, json.loads(out.read_text())
 

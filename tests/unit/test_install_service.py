@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from companion.config import load_site
-from companion.daemon import SERVICE_COMMANDS, SERVICE_GROUPS, install_service, service_source_dir
+from companion.daemon import (SERVICE_COMMANDS, SERVICE_FILES, SERVICE_GROUPS, SITE_TEMPLATE, install_service,
+                              service_source_dir)
 from companion.errors import DeviceError
 
 
@@ -72,3 +73,11 @@ def test_dry_run_changes_nothing_and_a_foreign_file_in_the_way_is_refused(tmp_pa
     with pytest.raises(DeviceError, match="exists and is not a link"):
         install_service(root, command=command)
     assert not (root / "etc").exists()  # refused before anything was written
+
+
+def test_a_wheel_carries_every_file_install_service_needs():
+    import tomllib
+
+    pyproject = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())
+    shipped = pyproject["tool"]["setuptools"]["data-files"]["share/aerograsp/systemd"]
+    assert {Path(path).name for path in shipped} == {name for name, _ in SERVICE_FILES} | {SITE_TEMPLATE}

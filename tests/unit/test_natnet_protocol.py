@@ -425,6 +425,11 @@ def test_an_old_frame_replayed_into_the_live_stream_is_never_a_restart():
         client.handle_datagram(message(7, rich_frame((4, 2), frame_number=7 + n % 2)), SERVER)
     assert client.latest().frame_number == 5011 and client.stats.extra["sequence_restarts"] == 0
     assert reasons(client) == {"restart_unconfirmed": 12} and accounted(client)
+    for n in (7, 8):  # two consecutive old frames back to back: still short of a restart, and the
+        client.handle_datagram(message(7, rich_frame((4, 2), frame_number=n)), SERVER)  # live stream resets them
+    client.handle_datagram(message(7, rich_frame((4, 2), frame_number=5012)), SERVER)
+    client.handle_datagram(message(7, rich_frame((4, 2), frame_number=9)), SERVER)
+    assert client.latest().frame_number == 5012 and client.stats.extra["sequence_restarts"] == 0
 
 
 def test_capture_times_never_go_backwards():
