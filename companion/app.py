@@ -38,6 +38,7 @@ from .safety import Failsafe, FailsafeMachine
 from .types import AttitudeSetpoint, FlightMode, OutputMode, PoseSample, Reference, StateEstimate, VehicleTelemetry
 
 MOCAP_FORWARD_HZ = 50.0  # ODOMETRY to PX4 at 30–50 Hz [SRC: reference/mavlink-px4.md]
+MOCAP_FORWARD_SLACK_S = 0.001  # a tick up to 1 ms early still forwards (loop jitter; the link allows as much)
 FIRST_SAMPLES_TIMEOUT_S = 5.0
 # ASM: how long the autopilot's own checks may take to pass once the vision stream flows (EKF2
 # starts fusing it within about a second; a flight that follows another reopens the link)
@@ -90,7 +91,8 @@ class MocapForwarder:
 
     async def forward(self, t_s: float) -> None:
         pose = self.estimator.accepted_pose
-        if pose is not None and pose is not self._sent and t_s - self._sent_t_s >= 1.0 / MOCAP_FORWARD_HZ - 1e-9:
+        if pose is not None and pose is not self._sent \
+                and t_s - self._sent_t_s >= 1.0 / MOCAP_FORWARD_HZ - MOCAP_FORWARD_SLACK_S:
             self._sent, self._sent_t_s = pose, t_s
             await self.flight.send_mocap(pose)
 
@@ -177,6 +179,11 @@ class Companion:
                 if mode is not FlightMode.LAND:
                     await p.flight.land()
                     self._event("autopilot land", {"why": "takeover"})
+            elif self.mission is None:
+                # a takeover whose vehicle touched down and disarmed before this flight looked
+                self._outcome = "takeover: already on the ground"
+                self._event("takeover", {"why": "the vehicle is disarmed: nothing to land"})
+                return self._result(LoopStats(rate_hz=self.cfg.loop.rate_hz))
             else:
                 self.sequencer = MissionSequencer(self.mission, self._estimate.chi, vehicle=self.cfg)
                 await self._arm_and_offboard()
@@ -210,6 +217,8 @@ class Companion:
             # in the air, or not yet known to be on the ground (the land detector's first report
             # can trail the armed state): a vehicle this process did not arm is only ever landed
             return True
+        if self.mission is None:
+            return False  # a takeover of a vehicle already down: nothing will fly, nothing to check
         t_settled = p.clock.now_s() + AUTOPILOT_SETTLE_S
         while True:  # mocap keeps flowing while the autopilot's checks come good
             problems = await p.flight.preflight_problems()

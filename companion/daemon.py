@@ -157,9 +157,8 @@ class Daemon:
         while p.flight.telemetry() is None and p.clock.now_s() < t_end and not idle.task.done():
             await asyncio.sleep(0.05)
         tel = p.flight.telemetry()
-        if tel is not None and tel.armed and tel.in_air:
-            await self._land_for_takeover(p, tel)
-            await self._begin_flight(None, takeover=True)
+        if tel is not None and tel.armed and tel.in_air and self.flight is None and self._busy_since is None:
+            await self._take_over(p, tel)  # unless the idle loop's own check got there first
 
     async def _idle_tick(self, t_s: float, k: int) -> bool:
         p, mocap = self.idle.ports, self.idle.mocap
@@ -172,8 +171,8 @@ class Daemon:
             tel = p.flight.telemetry()
             if tel is not None:
                 if tel.armed and tel.in_air and self.flight is None and self._busy_since is None:
-                    await self._land_for_takeover(p, tel)
-                    asyncio.get_running_loop().create_task(self._begin_flight(None, takeover=True))
+                    self._busy_since = time.monotonic()  # at once: one takeover, and the watchdog sees a hand-over
+                    asyncio.get_running_loop().create_task(self._take_over(p, tel))
                     return False
                 problems += await p.flight.preflight_problems()
                 if tel.armed:
@@ -199,6 +198,16 @@ class Daemon:
                 await idle.task
         self._ticks_before += idle.loop.stats.ticks
         await idle.stack.aclose()
+
+    async def _take_over(self, p: Ports, tel: VehicleTelemetry) -> None:
+        """Land the vehicle found in the air over the idle link, then fly the takeover."""
+        self._busy_since = time.monotonic()
+        try:
+            await self._land_for_takeover(p, tel)
+        except BaseException:
+            self._busy_since = None
+            raise
+        await self._begin_flight(None, takeover=True)
 
     async def _land_for_takeover(self, p: Ports, tel: VehicleTelemetry) -> None:
         """A vehicle armed in the air that this process did not launch: the autopilot lands it now,

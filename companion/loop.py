@@ -86,7 +86,8 @@ class FixedRateLoop:
             next_deadline = t0 + k * self.period_s
             if after > next_deadline:
                 self.stats.overruns += 1
-                newest_passed = math.floor((after - t0) / self.period_s)
+                # never behind k: rounding can put a time just past deadline k back before it
+                newest_passed = max(k, math.floor((after - t0) / self.period_s))
                 self.stats.skipped_deadlines += newest_passed - k
                 k = newest_passed
             await self.clock.sleep_until(t0 + k * self.period_s)

@@ -531,6 +531,8 @@ class MavsdkLink:
 
     def _on_mode(self, mode, _user_data) -> None:
         self._mode = _FLIGHT_MODES.get(mode, FlightMode.UNKNOWN)
+        if self._mode is FlightMode.LAND:
+            self._land_accepted = False  # shown now: should the mode leave LAND, close() lands again
 
     def _on_in_air(self, in_air, _user_data) -> None:
         self._in_air = bool(in_air)

@@ -97,7 +97,7 @@ MAX_ABS_POSITION_M = 1000.0  # ASM: any capture volume is a few tens of metres
 QUATERNION_NORM_TOLERANCE = 0.01  # ASM: Motive sends unit float32 quaternions (|q| − 1 ≈ 1e-7)
 MAX_LATENCY_S = 1.0  # ASM: a frame older than this is no measurement of the present
 SEQUENCE_RESTART_FRAMES = 1000  # ASM: a frame-number jump this large is Motive restarting, not loss
-# ASM: consecutive frames far below the last before they count as a Motive restart; one old packet
+# ASM: consecutive frames far from the last before they count as a Motive restart; one old packet
 # replayed (or a stray sender) never gets there while the live stream keeps arriving
 RESTART_CONFIRM_FRAMES = 3
 
@@ -885,18 +885,19 @@ class NatNetClient:
         if last is None:
             return 0
         step = frame_number - last
-        if step > 0:
+        if 0 < step <= SEQUENCE_RESTART_FRAMES:
             self._restart_candidate = None
-            return step - 1 if step <= SEQUENCE_RESTART_FRAMES else None
-        if step >= -SEQUENCE_RESTART_FRAMES:
+            return step - 1
+        if -SEQUENCE_RESTART_FRAMES <= step <= 0:
             raise PacketRejected("out_of_order", f"frame number = {frame_number}: must exceed the last "
                                                  f"accepted {last}")
+        # far from the last, either way: Motive restarted or resumed, or a stray packet
         candidate = self._restart_candidate
         follows = candidate is not None and 0 < frame_number - candidate[0] <= SEQUENCE_RESTART_FRAMES
         seen = candidate[1] + 1 if follows else 1
         if seen < RESTART_CONFIRM_FRAMES:
             self._restart_candidate = (frame_number, seen)
-            raise PacketRejected("restart_unconfirmed", f"frame number = {frame_number}: {-step} below the last "
+            raise PacketRejected("restart_unconfirmed", f"frame number = {frame_number}: {abs(step)} from the last "
                                                         f"accepted {last}; a restart needs {RESTART_CONFIRM_FRAMES} "
                                                         f"consecutive such frames, this is {seen}")
         self._restart_candidate = None

@@ -202,6 +202,17 @@ def test_a_takeover_never_interrupts_a_landing_the_autopilot_flies():
     assert largest_rise_m(heights) <= 0.02
 
 
+def test_a_takeover_that_finds_the_vehicle_already_disarmed_ends_without_flying():
+    # the LAND went out over the idle link; the vehicle touched down before this flight looked
+    cfg = load_vehicle()
+    mission = load_mission(HOVER, vehicle=cfg)
+    backend = sim_backend(cfg, mission, seed=3)
+    result = asyncio.run(Companion(cfg, None, backend.ports, truth=backend.truth).run())
+    assert result.outcome == "takeover: already on the ground"
+    assert [k for _, k, _ in result.events] == ["takeover"]
+    assert not backend.world.commander.armed
+
+
 def test_restart_with_vehicle_in_the_air_takes_over_and_lands_at_once_never_climbs():
     result, heights, sent, world = takeover_in_sim(FlightMode.HOLD)  # PX4's offboard-loss action after the daemon died
     kinds = [k for _, k, _ in result.events]

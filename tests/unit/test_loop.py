@@ -88,3 +88,20 @@ def test_stop_ends_the_loop():
 def test_rate_must_be_positive_and_finite():
     with pytest.raises(ValueError, match="rate_hz"):
         FixedRateLoop(StepClock(), float("nan"), None)
+
+
+def test_a_tick_ending_a_rounding_error_past_the_next_deadline_is_never_replayed():
+    # found by search: (after - t0) / period rounds down to 3332 although after > t0 + 3333 period
+    t0, after = 15.100975378386005, 31.765975378386006
+    clock = StepClock()
+    clock.t = t0
+    ticks = []
+
+    async def tick(t, k):
+        ticks.append(k)
+        if k == 3332:
+            clock.t = after
+        return k < 3334
+
+    stats = run(FixedRateLoop(clock, 200.0, tick))
+    assert ticks[-3:] == [3332, 3333, 3334] and stats.skipped_deadlines == 0

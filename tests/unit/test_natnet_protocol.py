@@ -430,6 +430,9 @@ def test_an_old_frame_replayed_into_the_live_stream_is_never_a_restart():
     client.handle_datagram(message(7, rich_frame((4, 2), frame_number=5012)), SERVER)
     client.handle_datagram(message(7, rich_frame((4, 2), frame_number=9)), SERVER)
     assert client.latest().frame_number == 5012 and client.stats.extra["sequence_restarts"] == 0
+    client.handle_datagram(message(7, rich_frame((4, 2), frame_number=90_000)), SERVER)  # a stray far ahead
+    client.handle_datagram(message(7, rich_frame((4, 2), frame_number=5013)), SERVER)
+    assert client.latest().frame_number == 5013 and client.stats.extra["sequence_restarts"] == 0
 
 
 def test_capture_times_never_go_backwards():
