@@ -45,9 +45,11 @@ def test_idle_forwards_only_frames_the_gate_accepts_and_status_counts_the_rest(t
                                   mocap=MocapForwarder(StateEstimator(safety=cfg.safety), link))
     glitch_frame = 30
 
+    jitter_s = np.random.default_rng(5).uniform(-0.0008, 0.0008, 60)  # the idle loop's wake-ups are not exact
+
     async def scenario():
         for n in range(60):
-            t_s = n * FRAME_S
+            t_s = n * FRAME_S + jitter_s[n]
             pos = ON_THE_FLOOR_M + (np.array([2.0, 0.0, 0.0]) if n == glitch_frame else 0.0)
             stream.pose = PoseSample(t_s=t_s, pos_enu_m=pos, q_wxyz=LEVEL, frame_number=n)
             await daemon._idle_tick(t_s, 0)  # k + 1 = 1: never a preflight tick
@@ -55,7 +57,7 @@ def test_idle_forwards_only_frames_the_gate_accepts_and_status_counts_the_rest(t
     asyncio.run(scenario())
     sent_frames = [p.frame_number for p in link.sent]
     assert glitch_frame not in sent_frames
-    assert sent_frames == [n for n in range(60) if n != glitch_frame]
+    assert sent_frames == [n for n in range(60) if n != glitch_frame]  # every other frame: 50 Hz to PX4
     assert max(abs(p.pos_enu_m[0]) for p in link.sent) == 0.0
     status = _estimator(daemon.idle.mocap.estimator, daemon.idle.estimate)
     assert status["mocap_gate"]["rejected"] == 1 and status["mocap_gate"]["accepted"] == 59
