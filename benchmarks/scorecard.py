@@ -108,6 +108,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import dataclasses
+import gc
 import importlib.metadata
 import json
 import math
@@ -416,14 +417,23 @@ class EmulatorHost:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._threads: list[threading.Thread] = []
+        self.longest_gc_pause_s = 0.0
+        self._gc_started = 0.0
 
     @classmethod
     def for_mission(cls, cfg: VehicleConfig, mission_path: Path, seed: int,
                     px4_params: dict[str, float] | None = None) -> "EmulatorHost":
         return cls(cfg, load_mission(mission_path, vehicle=cfg), seed, px4_params)
 
+    def _on_gc(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._gc_started = time.perf_counter()
+        else:
+            self.longest_gc_pause_s = max(self.longest_gc_pause_s, time.perf_counter() - self._gc_started)
+
     def __enter__(self) -> "EmulatorHost":
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # what `aerograsp emulate` sets for its device threads
+        gc.callbacks.append(self._on_gc)  # a collection stops every emulator: the rig's own stalls
         server = threading.Thread(target=lambda: asyncio.run(self._serve()), name="scorecard-emulator", daemon=True)
         server.start()
         self._threads.append(server)
@@ -436,6 +446,8 @@ class EmulatorHost:
         return self
 
     def __exit__(self, *exc) -> None:
+        with contextlib.suppress(ValueError):
+            gc.callbacks.remove(self._on_gc)
         self._done.set()
         if self._loop is not None and self._stop is not None:
             self._loop.call_soon_threadsafe(self._stop.set)
@@ -706,6 +718,7 @@ class LongHover:
     offset_s: float
     failsafes: list  # (monotonic, state, reason)
     ending: str  # what ended the flight: its summary's outcome, or the companion's last words
+    longest_gc_pause_ms: float  # the emulator host's: every emulator stood still that long
     unreached: list = field(default_factory=list)  # earlier attempts that never took off
 
     def cut_short(self, wanted_s: float) -> str:
@@ -752,7 +765,7 @@ def _long_hover(run: Run, hold_s: float, attempt: int) -> LongHover:
         end = min([t for t in endings if t > kinds["takeoff_done"]], default=ticks[-1]) + offset
         failsafes = [(e.t_s + offset, e.detail.get("state"), e.detail.get("reason")) for e in failsafe_events(record)]
         return LongHover(outcome, hold_s, start, end, np.array([r.t_wall_s for r in list(host.px4.setpoints)]),
-                         ticks, offset, failsafes, outcome)
+                         ticks, offset, failsafes, outcome, round(1000 * host.longest_gc_pause_s, 1))
 
 
 def s1_setpoint_stream(run: Run) -> Result:
@@ -767,7 +780,8 @@ def s1_setpoint_stream(run: Run) -> Result:
                   {"hold_s": round(lasted, 1), "fewest_per_1s_window": fewest, "longest_gap_ms": round(1000 * gap, 1),
                    "setpoints": int(np.sum((hover.setpoint_times >= hover.hold_start_s) & (hover.setpoint_times <= end))),
                    "failsafes": len([f for f in hover.failsafes if hover.hold_start_s <= f[0] <= end]),
-                   "outcome": hover.outcome, "unreached_attempts": hover.unreached})
+                   "outcome": hover.outcome, "host_longest_gc_pause_ms": hover.longest_gc_pause_ms,
+                   "unreached_attempts": hover.unreached})
 
 
 def s15_loop_timing(run: Run) -> Result:

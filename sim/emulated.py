@@ -23,6 +23,7 @@ import argparse
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import json
 import os
 import signal
@@ -47,6 +48,11 @@ LOOPBACK = "127.0.0.1"
 ENDPOINT_KEYS = ("mavlink", "natnet", "dynamixel", "jrk", "encoder")
 SERVO_MODE_POSITION = 3  # SRC: XM430 Operating Mode (11) value for position control
 GIL_SWITCH_INTERVAL_S = 0.0005  # ASM: CPython's default is 5 ms
+# The emulators keep a record of everything they received. A full collection over those records
+# stalled every emulator thread 150–300 ms a few times in a 10-min hover (measured: five "pose
+# stale" holds and a 283 ms setpoint gap at the vehicle, while the companion's ticks never spaced
+# more than 12.5 ms); freezing what has survived this long keeps each collection to what is new.
+GC_FREEZE_PERIOD_S = 5.0  # ASM
 NATNET_DATA_PORT = 1511  # SRC: Motive's default data port (announced; frames go unicast)
 
 
@@ -98,6 +104,7 @@ class EmulatedVehicle:
                                      up_axis=hw.natnet_up_axis, host=LOOPBACK,
                                      data_port=NATNET_DATA_PORT)
         self._started = False
+        self._freezer: asyncio.Task | None = None
 
     def _hold_start_pose(self, scene: Scene) -> None:
         """The servos as the arm driver's ``close()`` leaves them: position mode, torque on, holding
@@ -131,10 +138,13 @@ class EmulatedVehicle:
         self.dynamixel.start()
         self.jrk.start()
         self._started = True
+        self._freezer = asyncio.get_running_loop().create_task(_freeze_survivors())
         return self.endpoints
 
     async def close(self) -> None:
         """Stop every emulator (also those that never started) and free their ptys and FIFOs."""
+        if self._freezer is not None:
+            self._freezer.cancel()
         await self.natnet.close()
         self.jrk.close()
         self.dynamixel.close()
@@ -150,6 +160,12 @@ class EmulatedVehicle:
 
     async def __aexit__(self, *exc) -> None:
         await self.close()
+
+
+async def _freeze_survivors() -> None:
+    while True:
+        gc.freeze()
+        await asyncio.sleep(GC_FREEZE_PERIOD_S)
 
 
 # --- what the emulated backend hands over: config, scene, seed -----------------------------------
