@@ -417,7 +417,7 @@ class EmulatorHost:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._threads: list[threading.Thread] = []
-        self.longest_gc_pause_s = 0.0
+        self.gc_pauses: list[tuple[float, float]] = []  # (monotonic start, duration s)
         self._gc_started = 0.0
 
     @classmethod
@@ -427,9 +427,12 @@ class EmulatorHost:
 
     def _on_gc(self, phase: str, info: dict) -> None:
         if phase == "start":
-            self._gc_started = time.perf_counter()
+            self._gc_started = time.monotonic()
         else:
-            self.longest_gc_pause_s = max(self.longest_gc_pause_s, time.perf_counter() - self._gc_started)
+            self.gc_pauses.append((self._gc_started, time.monotonic() - self._gc_started))
+
+    def longest_gc_pause_s(self, t0: float, t1: float) -> float:
+        return max((d for t, d in self.gc_pauses if t0 <= t <= t1), default=0.0)
 
     def __enter__(self) -> "EmulatorHost":
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # what `aerograsp emulate` sets for its device threads
@@ -718,7 +721,7 @@ class LongHover:
     offset_s: float
     failsafes: list  # (monotonic, state, reason)
     ending: str  # what ended the flight: its summary's outcome, or the companion's last words
-    longest_gc_pause_ms: float  # the emulator host's: every emulator stood still that long
+    longest_gc_pause_ms: float  # the emulator host's, in the hold: every emulator stood still that long
     unreached: list = field(default_factory=list)  # earlier attempts that never took off
 
     def cut_short(self, wanted_s: float) -> str:
@@ -765,7 +768,7 @@ def _long_hover(run: Run, hold_s: float, attempt: int) -> LongHover:
         end = min([t for t in endings if t > kinds["takeoff_done"]], default=ticks[-1]) + offset
         failsafes = [(e.t_s + offset, e.detail.get("state"), e.detail.get("reason")) for e in failsafe_events(record)]
         return LongHover(outcome, hold_s, start, end, np.array([r.t_wall_s for r in list(host.px4.setpoints)]),
-                         ticks, offset, failsafes, outcome, round(1000 * host.longest_gc_pause_s, 1))
+                         ticks, offset, failsafes, outcome, round(1000 * host.longest_gc_pause_s(start, end), 1))
 
 
 def s1_setpoint_stream(run: Run) -> Result:
