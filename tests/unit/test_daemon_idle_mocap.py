@@ -45,7 +45,9 @@ def test_idle_forwards_only_frames_the_gate_accepts_and_status_counts_the_rest(t
                                   mocap=MocapForwarder(StateEstimator(safety=cfg.safety), link))
     glitch_frame = 30
 
-    jitter_s = np.random.default_rng(5).uniform(-0.0008, 0.0008, 60)  # the idle loop's wake-ups are not exact
+    # on absolute deadlines a wake-up is never early, but up to a millisecond late: a late tick then
+    # an on-time one come less than a period apart
+    jitter_s = np.random.default_rng(5).uniform(0.0, 0.0009, 60)
 
     async def scenario():
         for n in range(60):
