@@ -498,7 +498,7 @@ def test_rigid_body_section_size_must_match_its_count_on_4_1():
 
 def test_foreign_sources_and_sessionless_frames_are_rejected():
     client = primed_client((4, 1))
-    client.handle_datagram(message(7, rich_frame((4, 1))), ("10.1.2.3", 1510))
+    client.handle_datagram(message(7, rich_frame((4, 1))), ("198.51.100.3", 1510))
     assert reasons(client) == {"foreign_source": 1} and client.latest() is None
     fresh = NatNetClient("127.0.0.1", 7)
     fresh.handle_datagram(message(7, rich_frame((4, 1))), SERVER)
@@ -609,8 +609,8 @@ def test_multicast_socket_joins_the_group_on_the_interface():
 
 
 def test_multicast_group_must_be_multicast():
-    with pytest.raises(ConfigError, match="natnet_multicast = '192.168.1.5'"):
-        natnet.open_multicast_socket("192.168.1.5", 0, "127.0.0.1")
+    with pytest.raises(ConfigError, match="natnet_multicast = '198.51.100.5'"):
+        natnet.open_multicast_socket("198.51.100.5", 0, "127.0.0.1")
 
 
 def test_client_settings_are_validated():
