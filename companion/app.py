@@ -80,6 +80,15 @@ class RunResult:
     failsafe_history: list = field(default_factory=list)
 
 
+async def land_unless_landing(flight: FlightLink, tel: VehicleTelemetry) -> bool:
+    """Have the autopilot land, unless it already flies a landing (which nothing may interrupt):
+    True when LAND was sent."""
+    if tel.flight_mode is FlightMode.LAND:
+        return False
+    await flight.land()
+    return True
+
+
 class MocapForwarder:
     """Hands the autopilot the estimator's newest accepted frame, each once and at most
     MOCAP_FORWARD_HZ: never a raw or rejected frame, never a repeat."""
@@ -166,18 +175,16 @@ class Companion:
                 # estimate; the companion never arms, never enters offboard, never interrupts a
                 # landing the autopilot is already flying, and never holds first (a hold entered
                 # while the vehicle moves down dips, then climbs back to where it began)
-                mode = p.flight.telemetry().flight_mode
+                tel = p.flight.telemetry()
+                mode = tel.flight_mode
                 self._rest_z_m = 0.0 if math.isnan(self._rest_z_m) else self._rest_z_m
                 self.failsafe.land_now(p.clock.now_s(), "takeover after restart")
                 self._outcome = "takeover: landed"
                 self._autopilot_landing = True
-                if mode is FlightMode.LAND:
-                    why = "the autopilot is already landing: watch it down"
-                else:
-                    why = "vehicle armed in the air: land"
+                why = ("the autopilot is already landing: watch it down" if mode is FlightMode.LAND
+                       else "vehicle armed in the air: land")
                 self._event("takeover", {"why": why, "autopilot_mode": mode.value if mode is not None else None})
-                if mode is not FlightMode.LAND:
-                    await p.flight.land()
+                if await land_unless_landing(p.flight, tel):
                     self._event("autopilot land", {"why": "takeover"})
             elif self.mission is None:
                 # a takeover whose vehicle touched down and disarmed before this flight looked

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .app import MOCAP_FORWARD_HZ, Companion, MocapForwarder, Ports
+from .app import MOCAP_FORWARD_HZ, Companion, MocapForwarder, Ports, land_unless_landing
 from .config import SiteConfig, VehicleConfig
 from .control_socket import serve as serve_socket
 from .errors import AerograspError, ConfigError, DeviceError, PreflightError
@@ -36,7 +36,7 @@ from .flightlog import FlightLog, dumps_json_safe
 from .loop import FixedRateLoop
 from .preflight import link_age_s
 from .sdnotify import Notifier
-from .types import FlightMode, StateEstimate, VehicleTelemetry
+from .types import StateEstimate, VehicleTelemetry
 from .wiring import open_backend
 
 PREFLIGHT_PERIOD_S = 1.0
@@ -168,7 +168,6 @@ class Daemon:
         await mocap.forward(t_s)
         if (k + 1) % max(1, round(PREFLIGHT_PERIOD_S * MOCAP_FORWARD_HZ)) == 0:
             problems = [f"no data from {name}" for name, ok in self._presence(p).items() if not ok]
-            tel = p.flight.telemetry()
             if tel is not None:
                 if tel.armed and tel.in_air and self.flight is None and self._busy_since is None:
                     self._busy_since = time.monotonic()  # at once: one takeover, and the watchdog sees a hand-over
@@ -213,14 +212,13 @@ class Daemon:
         """A vehicle armed in the air that this process did not launch: the autopilot lands it now,
         over the link already up (the takeover flight's own link takes seconds to come up, and a
         hold meanwhile dips and climbs back); a landing already under way goes on."""
-        if tel.flight_mode is FlightMode.LAND:
-            return
         try:
-            await p.flight.land()
+            sent = await land_unless_landing(p.flight, tel)
         except DeviceError as exc:  # the takeover flight commands it again
             self._say(f"takeover: LAND refused ({exc}); the takeover flight tries again")
         else:
-            self._say("takeover: vehicle armed in the air, LAND commanded")
+            if sent:
+                self._say("takeover: vehicle armed in the air, LAND commanded")
 
     # --- flights ----------------------------------------------------------------------------
 
@@ -474,9 +472,8 @@ async def land_now(cfg: VehicleConfig, site: SiteConfig) -> str:
                               f"{LAND_TELEMETRY_WAIT_S:g} s")
         if not tel.armed:
             return "disarmed: nothing to land"
-        if tel.flight_mode is FlightMode.LAND:
+        if not await land_unless_landing(link, tel):
             return "the autopilot is already landing"
-        await link.land()
         return f"LAND commanded (was {tel.flight_mode.value}, {'in the air' if tel.in_air else 'on the ground'})"
     finally:
         await link.close()

@@ -4,9 +4,9 @@ Tick k is due at ``t0 + k / rate_hz``. After a tick the loop sleeps until the ne
 that deadline has already passed, the tick overran: it is counted, and the loop runs at once the
 tick of the newest deadline passed, skipping (and counting) any older ones instead of running
 late ticks back to back (a late controller must not try to catch up with stale inputs). A tick
-that ends just past the next deadline so costs one late tick, not a whole period of silence. With the simulator's lockstep clock the
-deadlines are virtual and the world advances to each one, so a mission runs as fast as the CPU
-allows and is the same for the same seed.
+that ends just past the next deadline so costs one late tick, not a whole period of silence.
+With the simulator's lockstep clock the deadlines are virtual and the world advances to each
+one, so a mission runs as fast as the CPU allows and is the same for the same seed.
 """
 
 from __future__ import annotations
