@@ -230,10 +230,10 @@ class StateEstimator:
             return PoseVerdict.POSITION_INNOVATION
         # the attitude is kept at the newest tick: turn it back to the capture instant with the gyro
         lag_s = max(self._att_t_s - pose.t_s, 0.0)
-        q_then = frames.quat_multiply(self._q_wxyz, _small_rotation(-lag_s * self._omega_flu))
+        q_then = frames.quat_multiply(self._q_wxyz, frames.quat_from_small_rotation(-lag_s * self._omega_flu))
         att_var = tn.att_noise_rad ** 2 + (tn.gyro_drift_rad_s * since_s) ** 2 \
             + (_norm(self._omega_flu) * tn.capture_time_error_s) ** 2
-        innovation = rotation_vector(frames.quat_multiply(frames.quat_conjugate(q_then), pose.q_wxyz))
+        innovation = frames.rotation_vector(frames.quat_multiply(frames.quat_conjugate(q_then), pose.q_wxyz))
         if not gate_distance_sq(innovation, att_var) <= tn.gate_chi2:
             return PoseVerdict.ATTITUDE_INNOVATION
         return PoseVerdict.ACCEPTED
@@ -269,7 +269,7 @@ class StateEstimator:
         turned_var = tn.att_noise_rad ** 2 + (_norm(self._omega_flu) * tn.capture_time_error_s) ** 2
         floor_m = tn.smallest_jump_m if tracked else 0.0
         step_m = after.pos_enu_m - before.pos_enu_m
-        turned = _norm(rotation_vector(frames.quat_multiply(frames.quat_conjugate(before.q_wxyz), after.q_wxyz)))
+        turned = _norm(frames.rotation_vector(frames.quat_multiply(frames.quat_conjugate(before.q_wxyz), after.q_wxyz)))
         if not (_norm(step_m) <= s.max_speed_m_s * dt + max(floor_m, math.sqrt(k2 * moved_var))
                 and turned <= s.max_rate_rad_s * dt + math.sqrt(k2 * turned_var)):
             return False
@@ -417,25 +417,5 @@ def reachable(pos_enu_m: np.ndarray, p0_m: np.ndarray, v0_m_s: np.ndarray, cov0:
         & (np.linalg.norm(off_course_m, axis=-1) <= 0.5 * max_accel_m_s2 * dt * dt + k_sigma * np.sqrt(extrapolated_var))
 
 
-def rotation_vector(q_wxyz: np.ndarray) -> np.ndarray:
-    """The rotation vector (axis × angle, angle ≤ π) of a unit quaternion."""
-    q = np.asarray(q_wxyz, dtype=float)
-    if q.ndim == 1:
-        w, x, y, z = q.tolist() if q[0] >= 0.0 else (-q).tolist()  # q and −q are the same rotation
-        sin_half = math.sqrt(x * x + y * y + z * z)
-        scale = 2.0 * math.atan2(sin_half, w) / sin_half if sin_half > 1e-12 else 2.0
-        return np.array([x * scale, y * scale, z * scale])
-    q = np.where(q[..., :1] < 0.0, -q, q)
-    vec = q[..., 1:]
-    sin_half = np.linalg.norm(vec, axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(sin_half, q[..., :1])
-    return vec * np.where(sin_half > 1e-12, angle / np.maximum(sin_half, 1e-12), 2.0)
-
-
 def _norm(v: np.ndarray) -> float:
     return math.hypot(*v.tolist())
-
-
-def _small_rotation(rotvec_rad: np.ndarray) -> np.ndarray:
-    x, y, z = (0.5 * rotvec_rad).tolist()
-    return frames.quat_normalize(np.array([1.0, x, y, z]))

@@ -131,6 +131,31 @@ def _rotmat_to_quat_one(r: np.ndarray) -> np.ndarray:
     return np.array([c * scale for c in q])
 
 
+def quat_from_small_rotation(rotvec_rad: np.ndarray) -> np.ndarray:
+    """Quaternion of a small rotation vector (first order, normalised)."""
+    v = np.asarray(rotvec_rad, dtype=float)
+    if v.ndim == 1:
+        x, y, z = (0.5 * v).tolist()
+        return quat_normalize(np.array([1.0, x, y, z]))
+    half = 0.5 * v
+    return quat_normalize(np.concatenate([np.ones(half.shape[:-1] + (1,)), half], axis=-1))
+
+
+def rotation_vector(q_wxyz: np.ndarray) -> np.ndarray:
+    """The rotation vector (axis × angle, angle ≤ π) of a unit quaternion."""
+    q = np.asarray(q_wxyz, dtype=float)
+    if q.ndim == 1:
+        w, x, y, z = q.tolist() if q[0] >= 0.0 else (-q).tolist()  # q and −q are the same rotation
+        sin_half = math.sqrt(x * x + y * y + z * z)
+        scale = 2.0 * math.atan2(sin_half, w) / sin_half if sin_half > 1e-12 else 2.0
+        return np.array([x * scale, y * scale, z * scale])
+    q = np.where(q[..., :1] < 0.0, -q, q)
+    vec = q[..., 1:]
+    sin_half = np.linalg.norm(vec, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(sin_half, q[..., :1])
+    return vec * np.where(sin_half > 1e-12, angle / np.maximum(sin_half, 1e-12), 2.0)
+
+
 # --- Euler Z-Y-X ------------------------------------------------------------------------------
 
 def euler_zyx_to_rotmat(rpy_rad: np.ndarray) -> np.ndarray:

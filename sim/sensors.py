@@ -24,12 +24,6 @@ from companion.validation import require_finite_array
 _TIME_EPS_S = 1e-9  # sample instants on a k/rate grid are compared with this tolerance
 
 
-def _small_rotation(rotvec_rad: np.ndarray) -> np.ndarray:
-    """Quaternion of a small rotation vector (first order, normalised)."""
-    half = 0.5 * np.asarray(rotvec_rad, dtype=float)
-    return frames.quat_normalize(np.concatenate([np.ones(half.shape[:-1] + (1,)), half], axis=-1))
-
-
 class MocapSensor:
     """OptiTrack-like rigid-body tracking of the vehicle.
 
@@ -108,7 +102,7 @@ class MocapSensor:
             return
         self._in_flight.append(PoseSample(
             t_s=t_frame_s, pos_enu_m=pos + pos_noise,
-            q_wxyz=frames.quat_multiply(q, _small_rotation(att_noise)),
+            q_wxyz=frames.quat_multiply(q, frames.quat_from_small_rotation(att_noise)),
             tracking_valid=True, latency_s=cfg.latency_s, frame_number=self._next_frame))
 
     def latest(self, t_now_s: float) -> PoseSample | None:

@@ -9,8 +9,8 @@ import pytest
 
 from companion import frames
 from companion.config import MocapSensorConfig, SafetyConfig
-from companion.estimation import (EstimatorTuning, PoseVerdict, StateEstimator, gate_distance_sq, is_pose, reachable,
-                                  rotation_vector)
+from companion.estimation import EstimatorTuning, PoseVerdict, StateEstimator, gate_distance_sq, is_pose, reachable
+from companion.frames import rotation_vector
 from companion.types import ImuSample, PoseSample
 
 SAFETY = SafetyConfig()
