@@ -21,6 +21,8 @@ CONTROLLERS = ("adaptive", "asmc", "pid")
 
 
 SEED_MAX = 2**32 - 1  # the simulator's generators take any non-negative integer; 32 bits is plenty and stays printable
+TRUTH_HELP = ("the simulated vehicle: randomized (the default: drawn within the vehicle file's [truth] tolerances "
+              "from --seed), nominal (the vehicle file exactly) or a truth file (TOML of true figures)")
 JSON_HELP = "also write the result as JSON to this file (- for standard output; the text then goes to stderr)"
 
 # What each exit code means (README: Commands); an error's own ``exit_code`` is one of these.
@@ -33,6 +35,7 @@ EXIT_CODES = {0: "success", 1: "refused or failed (the daemon said no; an unexpe
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
     p.add_argument("--seed", type=int, default=0, help=f"seed of every random process in the simulator (0…{SEED_MAX})")
+    p.add_argument("--truth", default="randomized", help=TRUTH_HELP)
     p.add_argument("--out", type=Path, help="run directory for the log, summary and figures (default: runs/<mission>-<controller>-seed<N>)")
 
 
@@ -87,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     emu.add_argument("--mission", help="take the scene (start pose, objects) from this mission (default: empty floor)")
     emu.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
     emu.add_argument("--seed", type=int, default=0, help=f"seed of every random process in the simulator (0…{SEED_MAX})")
+    emu.add_argument("--truth", default="randomized", help=TRUTH_HELP)
     emu.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
                      help="override an emulated PX4 parameter (e.g. COM_OBL_RC_ACT=5); repeatable")
 
@@ -228,7 +232,7 @@ def _emulate(args: argparse.Namespace) -> int:
 
     cfg = load_vehicle(args.vehicle)
     mission = load_mission(args.mission, vehicle=cfg) if args.mission else None
-    emulate(cfg, mission, args.seed, args.endpoints_json, _px4_params(args.px4_param))
+    emulate(cfg, mission, args.seed, args.endpoints_json, _px4_params(args.px4_param), truth=args.truth)
     return 0
 
 

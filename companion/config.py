@@ -280,6 +280,11 @@ class ImuSensorConfig(Section):
     gyro_bias_rad_s: float = spec(0.002, lo=0.0, hi=1.0, basis="ASM")
     accel_noise_m_s2: float = spec(0.05, lo=0.0, hi=10.0, basis="ASM")
     accel_bias_m_s2: float = spec(0.02, lo=0.0, hi=10.0, basis="ASM")
+    vibration_accel_m_s2_per_n: float = spec(0.15, lo=0.0, hi=10.0, basis="ASM", doc="per rotor, at its rotation rate, "
+                                             "per newton of its thrust (imbalance ∝ ω² ∝ thrust): ≈ 1 m/s² each at hover")
+    vibration_gyro_rad_s_per_n: float = spec(0.005, lo=0.0, hi=1.0, basis="ASM", doc="the same for the gyro")
+    rotor_hz_per_sqrt_n: float = spec(28.0, lo=1.0, hi=500.0, basis="ASM", doc="rotation rate per √thrust: ≈ 75 Hz "
+                                      "(4500 rpm) for a 14\" prop at 7 N")
 
 
 @dataclass(frozen=True)
@@ -348,6 +353,25 @@ class GripperConfig(Section):
 
 
 @dataclass(frozen=True)
+class AeroConfig(Section):
+    """Aerodynamic disturbances that grow with the state (sim/aero.py says where each comes from)."""
+
+    enabled: bool = spec(True, basis="ASM")
+    air_density_kg_m3: float = spec(1.2, lo=0.5, hi=1.5, basis="SRC", doc="ISA sea level, 20 °C ≈ 1.20")
+    prop_radius_m: float = spec(0.178, lo=0.02, hi=1.0, basis="DER", doc="14\" props (SunnySky V4006 on the S-650)")
+    rotor_plane_height_m: float = spec(0.05, lo=-0.5, hi=0.5, basis="ASM", doc="rotor discs above the base COM")
+    downwash_exposure: float = spec(0.3, lo=0.0, hi=1.0, basis="ASM", doc="share of the fully developed wake's dynamic "
+                                    "pressure the arm sees: it lies between the discs, in the wakes' edges")
+    arm_width_m: float = spec(0.03, lo=0.0, hi=0.2, basis="ASM", doc="frontal width of each link under the wake")
+    drag_coefficient: float = spec(1.2, lo=0.0, hi=3.0, basis="SRC", doc="a circular cylinder across the flow, Re ≈ 10⁴")
+    rotor_drag_per_s: float = spec(0.15, lo=0.0, hi=5.0, basis="ASM", doc="induced (momentum) drag of the rotors: a "
+                                   "horizontal force −m·c·v in the rotor plane, scaled by thrust ÷ hover thrust")
+    body_drag_area_m2: float = spec(0.05, lo=0.0, hi=2.0, basis="ASM", doc="Cd·A of the frame, battery and arm, each axis")
+    ground_effect: bool = spec(True, basis="ASM", doc="Cheeseman–Bennett thrust gain over the floor and the object's stand")
+    stand_top_radius_m: float = spec(0.12, lo=0.0, hi=1.0, basis="ASM", doc="the stand under a lying object, seen by the rotors")
+
+
+@dataclass(frozen=True)
 class SimConfig(Section):
     physics_rate_hz: float = spec(1000.0, lo=100.0, hi=20000.0, basis="ASM")
     ground_stiffness_n_m: float = spec(2.0e4, lo=100.0, hi=1e7, basis="ASM")
@@ -359,6 +383,37 @@ class SimConfig(Section):
     imu: ImuSensorConfig = _sub(ImuSensorConfig)
     encoder: EncoderConfig = _sub(EncoderConfig)
     wind: WindConfig = _sub(WindConfig)
+    aero: AeroConfig = _sub(AeroConfig)
+
+
+@dataclass(frozen=True)
+class TruthTolerances(Section):
+    """How far the real vehicle may be from this file: ``--truth randomized`` draws each figure
+    uniformly within ± its tolerance (ranges as [lo, hi]). Every default is ASM unless tagged:
+    a lab that has weighed and measured its rig narrows them."""
+
+    body_mass_rel: float = spec(0.10, lo=0.0, hi=0.5, basis="ASM", doc="battery variants, cabling, fasteners")
+    link_mass_rel: float = spec(0.15, lo=0.0, hi=0.5, basis="ASM", doc="brackets, horn screws, cable runs")
+    inertia_rel: float = spec(0.25, lo=0.0, hi=0.9, basis="ASM", doc="never measured on most rigs")
+    com_offset_m: float = spec(0.01, lo=0.0, hi=0.1, basis="ASM", doc="base COM from the rotor centre, each body axis")
+    arm_mount_offset_m: float = spec(0.01, lo=0.0, hi=0.1, basis="ASM", doc="shoulder joint from its nominal mount, x and z")
+    link_com_rel: float = spec(0.15, lo=0.0, hi=0.5, basis="ASM")
+    rotor_thrust_rel: float = spec(0.04, lo=0.0, hi=0.3, basis="ASM", doc="per rotor: prop and motor spread of k_f")
+    hover_thrust_rel: float = spec(0.06, lo=0.0, hi=0.3, basis="ASM", doc="all rotors: the configured hover thrust against "
+                                   "the true one (battery charge, ESC calibration)")
+    rotor_time_constant_s: tuple[float, ...] = spec((0.03, 0.06), lo=0.0, hi=0.5, basis="ASM",
+                                                    doc="range per rotor: 0.03–0.06 s for 14\" props (reference §7)")
+    imu_misalignment_rad: float = spec(0.01, lo=0.0, hi=0.2, basis="ASM", doc="IMU mounting, each axis (≈ 0.6°)")
+    servo_backlash_rad: tuple[float, ...] = spec((0.0, 0.0044), lo=0.0, hi=0.1, basis="SRC",
+                                                 doc="range: up to the XM series' 15 arcmin (0.25°, e-Manual)")
+    servo_compliance_rad_per_nm: tuple[float, ...] = spec((0.0, 0.02), lo=0.0, hi=1.0, basis="ASM",
+                                                          doc="range: horn and bracket flex outside the servo's encoder")
+
+    def check(self) -> None:
+        for name in ("rotor_time_constant_s", "servo_backlash_rad", "servo_compliance_rad_per_nm"):
+            lo, hi = getattr(self, name)
+            if not lo <= hi:
+                raise field_error(f"{_section_path(self)}{name}", (lo, hi), "lower end must not exceed the upper")
 
 
 @dataclass(frozen=True)
@@ -431,6 +486,7 @@ class VehicleConfig(Section):
     control: ControlConfig = _sub(ControlConfig)
     loop: LoopConfig = _sub(LoopConfig)
     sim: SimConfig = _sub(SimConfig)
+    truth: TruthTolerances = _sub(TruthTolerances)
     safety: SafetyConfig = _sub(SafetyConfig)
     hardware: HardwareConfig = _sub(HardwareConfig)
 
@@ -494,7 +550,7 @@ def load_site(path: str | Path | None = None, overrides: Mapping[str, str | None
     p = Path(path) if path is not None else site_path()
     data: dict[str, Any] = {}
     if p is not None:
-        data = _read_toml(p, "site file")
+        data = read_toml(p, "site file")
         if not isinstance(data, dict):
             raise ConfigError(f"site file {p}: must be a TOML table")
     flags = {k: v for k, v in (overrides or {}).items() if v is not None}
@@ -514,7 +570,7 @@ def load_site(path: str | Path | None = None, overrides: Mapping[str, str | None
         raise ConfigError(f"site file {p}: {exc}" if p is not None else str(exc)) from None
 
 
-def _read_toml(p: Path, what: str) -> Any:
+def read_toml(p: Path, what: str) -> Any:
     """A TOML file's table, or one ConfigError line naming the file and what is wrong with it."""
     text = read_text_file(what, p)
     try:
@@ -547,7 +603,7 @@ def parse_vehicle(data: Mapping[str, Any], source: str = "<mapping>") -> Vehicle
 def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
     """Read and validate a vehicle file (default: the shipped S-650)."""
     p = Path(path) if path is not None else vehicle_path()
-    return parse_vehicle(_read_toml(p, "vehicle config"), str(p))
+    return parse_vehicle(read_toml(p, "vehicle config"), str(p))
 
 
 def with_changes(section: Any, **changes: Any) -> Any:

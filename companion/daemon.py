@@ -53,6 +53,7 @@ class _Flight:
     run_dir: Path
     task: asyncio.Task | None = None
     takeover: bool = False
+    truth: dict | None = None  # the simulated vehicle's, for the summary
 
 
 @dataclass
@@ -238,7 +239,8 @@ class Daemon:
                 "output_mode": self.cfg.control.output_mode, "vehicle": self.cfg.name, "takeover": takeover})
             companion = Companion(self.cfg, mission, backend.ports, controller=self.controller, log=log,
                                   truth=backend.truth)
-            flight = _Flight(mission_id=name, companion=companion, run_dir=run_dir, takeover=takeover)
+            flight = _Flight(mission_id=name, companion=companion, run_dir=run_dir, takeover=takeover,
+                             truth=backend.truth_summary(self.cfg))
             self.flight = flight
             flight.task = asyncio.create_task(self._fly(flight, stack))
         except BaseException:
@@ -258,7 +260,8 @@ class Daemon:
                 result = await flight.companion.run()
             summary = summarize(result, mission=flight.mission_id, backend=self.backend, controller=self.controller,
                                 output_mode=self.cfg.control.output_mode, seed=self.seed,
-                                wall_time_s=time.monotonic() - wall0, log_path=flight.run_dir / "flight.mcap")
+                                wall_time_s=time.monotonic() - wall0, log_path=flight.run_dir / "flight.mcap",
+                                truth=flight.truth)
         except AerograspError as exc:
             summary = {"mission": flight.mission_id, "outcome": flight_failure(exc, flew=flight.companion.loop is not None),
                        "log": str(flight.run_dir / "flight.mcap")}

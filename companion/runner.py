@@ -50,22 +50,27 @@ def _choose_backend(requested: str, cfg: VehicleConfig, site: SiteConfig, say: C
 
 def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = "adaptive", seed: int = 0,
         out_dir: Path | None = None, realtime: bool = False, progress: Callable[[dict], None] | None = None,
-        site: SiteConfig | None = None) -> dict:
-    """Fly one mission on a backend and write its run directory; returns the summary."""
+        site: SiteConfig | None = None, truth: str = "randomized") -> dict:
+    """Fly one mission on a backend and write its run directory; returns the summary. ``truth``
+    is the simulated vehicle's (``--truth``); the hardware has its own."""
     out_dir = prepare_output_dir("--out", out_dir if out_dir is not None else
                                  RUNS_DIR / f"{mission.id.replace(':', '-')}-{controller}-seed{seed}")
     log_path = out_dir / "flight.mcap"
     metadata = {"mission": mission.id, "controller": controller, "backend": backend, "seed": seed,
-                "output_mode": cfg.control.output_mode, "software": __version__, "vehicle": cfg.name}
+                "output_mode": cfg.control.output_mode, "joint_mode": cfg.joints.mode, "software": __version__,
+                "vehicle": cfg.name}
     wall0 = time.monotonic()
-    with open_backend(backend, cfg, mission, seed=seed, realtime=realtime, site=site) as be:
+    with open_backend(backend, cfg, mission, seed=seed, realtime=realtime, site=site, truth=truth) as be:
+        truth_summary = be.truth_summary(cfg)
+        if truth_summary is not None:
+            metadata["truth"] = truth_summary["kind"]
         log = FlightLog(log_path, metadata=metadata)
         companion = Companion(cfg, mission, be.ports, controller=controller, log=log, progress=progress, truth=be.truth)
         result = asyncio.run(_run_with_signals(companion))
         result.grasp.update(be.grasp_truth())
     summary = summarize(result, mission=mission.id, backend=backend, controller=controller,
                         output_mode=cfg.control.output_mode, seed=seed, wall_time_s=time.monotonic() - wall0,
-                        log_path=log_path)
+                        log_path=log_path, truth=truth_summary)
     (out_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
     report_from_log(log_path, out_dir)
     return summary
@@ -83,7 +88,7 @@ async def _run_with_signals(companion: Companion) -> RunResult:
 
 
 def summarize(result: RunResult, *, mission: str, backend: str, controller: str, output_mode: str, seed: int,
-              wall_time_s: float, log_path: Path) -> dict:
+              wall_time_s: float, log_path: Path, truth: dict | None = None) -> dict:
     grasp = dict(result.grasp)
     return {
         "mission": mission, "backend": backend, "controller": controller, "output_mode": output_mode, "seed": seed,
@@ -93,6 +98,7 @@ def summarize(result: RunResult, *, mission: str, backend: str, controller: str,
                   "held": grasp["held"], "released_t_s": grasp["released_t_s"],
                   "object_landed_enu_m": grasp.get("object_landed_enu_m")},
         "loop": {"rate_hz": result.loop.rate_hz, "ticks": result.loop.ticks, "overruns": result.loop.overruns},
+        "truth": truth,
         "log": str(log_path),
     }
 
@@ -126,7 +132,8 @@ def run_command(args) -> dict:
     mission = load_mission(args.mission, vehicle=cfg)
     backend = _choose_backend(args.backend, cfg, args.site_config, print)
     summary = fly(cfg, mission, backend=backend, controller=args.controller, seed=args.seed, out_dir=args.out,
-                  realtime=args.realtime, progress=None if args.quiet else _progress_printer(), site=args.site_config)
+                  realtime=args.realtime, progress=None if args.quiet else _progress_printer(), site=args.site_config,
+                  truth=args.truth)
     _print_summary(summary)
     return summary
 
@@ -147,7 +154,7 @@ def compare_command(args) -> dict:
     for controller in controllers:
         print(f"flying {mission.id} with {controller} …", flush=True)
         flights[controller] = fly(cfg, mission, backend="sim", controller=controller, seed=args.seed,
-                                  out_dir=base / controller, progress=_progress_printer())
+                                  out_dir=base / controller, progress=_progress_printer(), truth=args.truth)
         held = (" · object held" if flights[controller]["grasp"]["held"] else " · object NOT held") if grasp_expected else ""
         print(f"  {controller}: {flights[controller]['outcome']}{held}", flush=True)
     comparison = controller_comparison(mission.id, flights, grasp_expected=grasp_expected)

@@ -25,6 +25,11 @@ class Backend:
     ports: Ports
     truth: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None
     world: Any = None  # the simulated world, when there is one
+    vehicle_truth: Any = None  # the simulator's true vehicle (sim.truth.TruthVehicle), when there is one
+
+    def truth_summary(self, cfg: VehicleConfig) -> dict | None:
+        """The summary's ``truth``: kind, seed, the true figures and their deviation from ``cfg``."""
+        return self.vehicle_truth.summary(cfg) if self.vehicle_truth is not None else None
 
     def grasp_truth(self) -> dict:
         """What the simulator knows of the grasp and the band switch cannot tell: whether the
@@ -52,16 +57,18 @@ def scene_for(mission) -> Any:
                  objects=tuple(SceneObject(**obj.scene_fields()) for obj in mission.objects))
 
 
-def sim_backend(cfg: VehicleConfig, mission, seed: int, realtime: bool = False, world=None) -> Backend:
-    """The in-process simulator: lockstep virtual time (or paced to the wall clock)."""
+def sim_backend(cfg: VehicleConfig, mission, seed: int, realtime: bool = False, world=None, truth=None) -> Backend:
+    """The in-process simulator: lockstep virtual time (or paced to the wall clock), flying the
+    true vehicle ``truth`` (a ``sim.truth.TruthVehicle``; None: the nominal one)."""
     from sim.devices import LockstepClock, PacedClock, SimArm, SimFlightLink, SimPoseSource, SimSpool
     from sim.world import SimWorld
 
-    world = world or SimWorld(cfg, scene_for(mission), seed=seed)
+    world = world or SimWorld(cfg, scene_for(mission), seed=seed, truth=truth)
     clock = PacedClock(world) if realtime else LockstepClock(world)
     ports = Ports(clock=clock, pose=SimPoseSource(world), flight=SimFlightLink(world), arm=SimArm(world),
                   spool=SimSpool(world))
-    return Backend("sim", ports, truth=lambda: (world.plant.chi.copy(), world.plant.dchi.copy()), world=world)
+    return Backend("sim", ports, truth=lambda: (world.plant.chi.copy(), world.plant.dchi.copy()), world=world,
+                   vehicle_truth=world.truth)
 
 
 CONTROL_SWITCH_INTERVAL_S = 0.0005  # ASM: a tenth of the 200 Hz period
@@ -128,7 +135,7 @@ def _last_line(path) -> str:
 
 
 @contextlib.contextmanager
-def emulated_backend(cfg: VehicleConfig, mission, seed: int):
+def emulated_backend(cfg: VehicleConfig, mission, seed: int, truth=None):
     """The real drivers against the device emulators, which run the plant in a separate process."""
     import json
     import subprocess
@@ -142,7 +149,7 @@ def emulated_backend(cfg: VehicleConfig, mission, seed: int):
 
     with tempfile.TemporaryDirectory(prefix="aerograsp-emulated-") as tmp:
         spec_path, endpoints_path, stderr_path = Path(tmp, "spec.json"), Path(tmp, "endpoints.json"), Path(tmp, "stderr")
-        spec_path.write_text(spec_json(cfg, scene_for(mission), seed), encoding="utf-8")
+        spec_path.write_text(spec_json(cfg, scene_for(mission), seed, truth), encoding="utf-8")
         with open(stderr_path, "wb") as stderr:
             process = subprocess.Popen([sys.executable, "-m", "sim.emulated", "--spec-json", str(spec_path),
                                         "--endpoints-json", str(endpoints_path)],
@@ -158,7 +165,8 @@ def emulated_backend(cfg: VehicleConfig, mission, seed: int):
                                       f"{_last_line(stderr_path)}")
                 time.sleep(0.05)
             endpoints = json.loads(endpoints_path.read_text(encoding="utf-8"))
-            yield Backend("emulated", _driver_ports(cfg, emulator_site(endpoints)), truth=None, world=None)
+            yield Backend("emulated", _driver_ports(cfg, emulator_site(endpoints)), truth=None, world=None,
+                          vehicle_truth=truth)
         finally:
             process.terminate()
             try:
@@ -195,27 +203,34 @@ def doctor(cfg: VehicleConfig, site: SiteConfig) -> dict:
     return report_dict(probe_all(cfg, site, detailed=True))
 
 
-def emulate(cfg: VehicleConfig, mission, seed: int, endpoints_json, px4_params: dict[str, float] | None = None) -> None:
+def emulate(cfg: VehicleConfig, mission, seed: int, endpoints_json, px4_params: dict[str, float] | None = None,
+            truth: str = "randomized") -> None:
     """Serve the emulated vehicle in this process until SIGTERM or SIGINT (``aerograsp emulate``)."""
     import asyncio
 
     from sim.emulated import serve
     from sim.plant import Scene
+    from sim.truth import make_truth
 
     scene = scene_for(mission) if mission is not None else Scene()
     asyncio.run(serve(cfg, scene, seed, endpoints_json, announce=lambda text: print(text, flush=True),
-                      px4_params=px4_params))
+                      px4_params=px4_params, truth=make_truth(truth, cfg, seed)))
 
 
 @contextlib.contextmanager
 def open_backend(name: str, cfg: VehicleConfig, mission, seed: int = 0, realtime: bool = False,
-                 site: SiteConfig | None = None):
-    """Yield the Backend for ``name``; its devices are closed by the Companion that uses them."""
+                 site: SiteConfig | None = None, truth: str = "randomized"):
+    """Yield the Backend for ``name``; its devices are closed by the Companion that uses them.
+    ``truth`` (``--truth``: nominal, randomized or a truth file) is the simulated vehicle's."""
+    if name in ("sim", "emulated"):
+        from sim.truth import make_truth
+
+        vehicle_truth = make_truth(truth, cfg, seed)
     if name == "sim":
-        yield sim_backend(cfg, mission, seed, realtime)
+        yield sim_backend(cfg, mission, seed, realtime, truth=vehicle_truth)
         return
     if name == "emulated":
-        with emulated_backend(cfg, mission, seed) as backend:
+        with emulated_backend(cfg, mission, seed, vehicle_truth) as backend:
             yield backend
         return
     if name == "hardware":

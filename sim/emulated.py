@@ -42,6 +42,7 @@ from .emulators.natnet import NatNetEmulator
 from .emulators.px4 import Px4Emulator
 from .gripper import SceneObject
 from .plant import Scene
+from .truth import TruthVehicle, make_truth, truth_from_table
 from .world import SimWorld
 
 LOOPBACK = "127.0.0.1"
@@ -88,9 +89,10 @@ def _dynamixel_ids(cfg: VehicleConfig) -> tuple[int, int]:
 class EmulatedVehicle:
     """All four emulators over one world; ``async with`` starts them and yields the endpoints."""
 
-    def __init__(self, cfg: VehicleConfig, scene: Scene, seed: int = 0, px4_params: dict[str, float] | None = None):
+    def __init__(self, cfg: VehicleConfig, scene: Scene, seed: int = 0, px4_params: dict[str, float] | None = None,
+                 truth: TruthVehicle | None = None):
         self.cfg = cfg
-        self.world = SimWorld(cfg, scene, seed=seed, px4_params=px4_params)
+        self.world = SimWorld(cfg, scene, seed=seed, px4_params=px4_params, truth=truth)
         self.px4 = Px4Emulator(self.world, host=LOOPBACK)
         self.world_lock = self.px4.world_lock
         devices = _LockedWorld(self.world, self.world_lock)
@@ -170,17 +172,24 @@ async def _freeze_survivors() -> None:
 
 # --- what the emulated backend hands over: config, scene, seed -----------------------------------
 
-def spec_json(cfg: VehicleConfig, scene: Scene, seed: int) -> str:
-    return json.dumps({"vehicle": dataclasses.asdict(cfg), "scene": dataclasses.asdict(scene), "seed": seed})
+def spec_json(cfg: VehicleConfig, scene: Scene, seed: int, truth: TruthVehicle | None = None) -> str:
+    truth_table = None if truth is None else {"kind": truth.kind, "seed": truth.seed, "params": truth.params()}
+    return json.dumps({"vehicle": dataclasses.asdict(cfg), "scene": dataclasses.asdict(scene), "seed": seed,
+                       "truth": truth_table})
 
 
-def parse_spec(text: str) -> tuple[VehicleConfig, Scene, int]:
+def parse_spec(text: str) -> tuple[VehicleConfig, Scene, int, TruthVehicle | None]:
     data = json.loads(text)
     scene = dict(data["scene"])
     scene["objects"] = tuple(SceneObject(**{k: tuple(v) if isinstance(v, list) else v for k, v in obj.items()})
                              for obj in scene["objects"])
     scene = Scene(**{k: tuple(v) if isinstance(v, list) else v for k, v in scene.items()})
-    return parse_vehicle(data["vehicle"], "emulator spec"), scene, int(data["seed"])
+    cfg = parse_vehicle(data["vehicle"], "emulator spec")
+    truth = data.get("truth")
+    if truth is not None:
+        truth = dataclasses.replace(truth_from_table(cfg, truth["params"], "emulator spec truth"),
+                                    kind=truth["kind"], seed=truth["seed"])
+    return cfg, scene, int(data["seed"]), truth
 
 
 def write_endpoints(path: Path, endpoints: dict[str, Any]) -> None:
@@ -194,7 +203,7 @@ def write_endpoints(path: Path, endpoints: dict[str, Any]) -> None:
 
 async def serve(cfg: VehicleConfig, scene: Scene, seed: int, endpoints_path: Path | None,
                 stop: asyncio.Event | None = None, announce=print,
-                px4_params: dict[str, float] | None = None) -> dict[str, Any]:
+                px4_params: dict[str, float] | None = None, truth: TruthVehicle | None = None) -> dict[str, Any]:
     """Run the emulated vehicle until ``stop`` is set (by default: SIGTERM or SIGINT)."""
     loop = asyncio.get_running_loop()
     stop = stop or asyncio.Event()
@@ -206,7 +215,7 @@ async def serve(cfg: VehicleConfig, scene: Scene, seed: int, endpoints_path: Pat
     for sig in signals:
         loop.add_signal_handler(sig, stop.set)
     try:
-        vehicle = EmulatedVehicle(cfg, scene, seed, px4_params)
+        vehicle = EmulatedVehicle(cfg, scene, seed, px4_params, truth)
         async with vehicle as endpoints:
             if endpoints_path is not None:
                 write_endpoints(endpoints_path, endpoints)
@@ -238,14 +247,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
     parser.add_argument("--mission", help="take the scene (start pose, objects) from this mission")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--truth", default="randomized", help="the simulated vehicle: nominal, randomized or a truth file")
     args = parser.parse_args(argv)
     if args.spec_json is not None:
-        cfg, scene, seed = parse_spec(args.spec_json.read_text(encoding="utf-8"))
+        cfg, scene, seed, truth = parse_spec(args.spec_json.read_text(encoding="utf-8"))
     else:
         cfg = load_vehicle(args.vehicle)
         scene, seed = scene_of_mission(args.mission, cfg), args.seed
+        truth = make_truth(args.truth, cfg, seed)
     asyncio.run(serve(cfg, scene, seed, args.endpoints_json,
-                      announce=lambda text: print(text, flush=True)))
+                      announce=lambda text: print(text, flush=True), truth=truth))
     return 0
 
 

@@ -83,6 +83,7 @@ from companion.types import JointMode
 from companion.validation import finite_float, finite_vector, require_finite_array
 
 from .gripper import BandContact, BandState, GripperModel, SceneObject, SpoolModel, band_contact
+from .truth import TruthVehicle, nominal_truth
 
 # Landing gear: four feet, body FLU, m (ASM). 28 cm below the base COM, so that the folded arm at
 # α = (0°, 110°) (lowest point: the elbow, 0.23 m below) clears the floor by 5 cm; also at (0°, 90°).
@@ -101,6 +102,7 @@ FRICTION_EPS_N = 1e-12
 # ASM: the friction spring's damping relative to the normal damping; with the full value the
 # pitch–arm mode of the vehicle resting on the floor oscillates at the step rate (1 kHz).
 FRICTION_DAMPING_FRACTION = 0.5
+BACKLASH_TORQUE_NM = 0.02  # ASM: the torque over which the gear play is taken up
 NEAR_MARGIN_M = 0.02  # band contact is evaluated only this close to an object's bounding sphere
 RANDOM_BLOCK = 1024  # gust noise drawn per trial in blocks of this many steps
 
@@ -141,7 +143,7 @@ def cylinder_inertia_link2_kgm2(obj: SceneObject) -> tuple[float, float, float]:
 # --- one code path for floats and arrays ---------------------------------------------------------
 
 class _FloatOps:
-    sin, cos, sqrt = staticmethod(math.sin), staticmethod(math.cos), staticmethod(math.sqrt)
+    sin, cos, sqrt, tanh = staticmethod(math.sin), staticmethod(math.cos), staticmethod(math.sqrt), staticmethod(math.tanh)
 
     @staticmethod
     def pos(x):
@@ -151,7 +153,11 @@ class _FloatOps:
     def clip(x, lo, hi):
         return lo if x < lo else (hi if x > hi else x)
 
-    minimum = staticmethod(min)
+    minimum, maximum = staticmethod(min), staticmethod(max)
+
+    @staticmethod
+    def where(condition, a, b):
+        return a if condition else b
 
     @staticmethod
     def max3(a, b, c):
@@ -167,7 +173,7 @@ class _FloatOps:
 
 
 class _ArrayOps:
-    sin, cos, sqrt = staticmethod(np.sin), staticmethod(np.cos), staticmethod(np.sqrt)
+    sin, cos, sqrt, tanh = staticmethod(np.sin), staticmethod(np.cos), staticmethod(np.sqrt), staticmethod(np.tanh)
 
     @staticmethod
     def pos(x):
@@ -177,7 +183,7 @@ class _ArrayOps:
     def clip(x, lo, hi):
         return np.minimum(np.maximum(x, lo), hi)
 
-    minimum = staticmethod(np.minimum)
+    minimum, maximum, where = staticmethod(np.minimum), staticmethod(np.maximum), staticmethod(np.where)
 
     @staticmethod
     def max3(a, b, c):
@@ -205,7 +211,10 @@ def _finite(name: str, value, shape: tuple[int, ...], width: int):
 class Plant:
     """The true vehicle (see the module docstring); ``step`` advances every trial by dt."""
 
-    def __init__(self, cfg: VehicleConfig, scene: Scene, seed=0, batch_shape: tuple[int, ...] = ()):
+    def __init__(self, cfg: VehicleConfig, scene: Scene, seed=0, batch_shape: tuple[int, ...] = (),
+                 truth: TruthVehicle | None = None):
+        self.truth = truth if truth is not None else nominal_truth(cfg)
+        cfg = self.truth.vehicle  # the true physical figures; the other sections are the vehicle file's
         self.cfg = cfg
         self.scene = scene
         self.batch_shape = tuple(int(n) for n in batch_shape)
@@ -221,16 +230,34 @@ class Plant:
         self._held_mass_kg = np.zeros(shape)
         self._held_inertia_kgm2 = np.zeros(shape + (3,))
         self._held_object = np.full(shape, -1)
+        self._held_diameter_m = np.zeros(shape)
+        self._held_length_m = np.zeros(shape)
         self._set_model()
 
-        # rotors
+        # rotors, placed from the true COM
         rot = cfg.rotors
-        self._half_span_m = rot.arm_length_m / math.sqrt(2.0)
-        tc = rot.time_constant_s
-        self._lag_gain = 1.0 - math.exp(-self.dt_s / tc) if tc > 0.0 else 1.0
+        truth = self.truth
+        half_span = rot.arm_length_m / math.sqrt(2.0)
+        cx, cy, cz = truth.com_offset_m
+        self._rotor_xy_m = tuple((half_span * ux - cx, half_span * uy - cy) for ux, uy in zip(ROTOR_X_UNITS, ROTOR_Y_UNITS))
+        self._lag_gains = tuple(1.0 - math.exp(-self.dt_s / tc) if tc > 0.0 else 1.0 for tc in truth.rotor_time_constant_s)
+        self.rotor_thrust_max_n = tuple(rot.thrust_max_n * k for k in truth.rotor_thrust_scale)
+        self._feet_m = tuple((fx - cx, fy - cy, fz - cz) for fx, fy, fz in FOOT_POSITIONS_BODY_M)
+        aero = cfg.sim.aero
+        self._aero_on = aero.enabled and cfg.sim.disturbances_enabled
+        self._ground_effect = self._aero_on and aero.ground_effect
+        self._rotor_plane_z_m = aero.rotor_plane_height_m - cz
+        self._wake_band_m = (half_span - aero.prop_radius_m, half_span + aero.prop_radius_m)
+        disc_area_m2 = math.pi * aero.prop_radius_m ** 2
+        # κ·Cd·w·q per metre of exposed span, per newton of total thrust (q = f/A of each rotor, f = Σf/4)
+        self._downwash_k = aero.downwash_exposure * aero.drag_coefficient * aero.arm_width_m / (4.0 * disc_area_m2)
+        self._stand_tops = tuple((obj.support_height_m, obj.centre_enu_m[0], obj.centre_enu_m[1])
+                                 for obj in scene.objects if obj.support == "stand")
+        self._servo_compliance = truth.servo_compliance_rad_per_nm
+        self._servo_half_backlash_rad = 0.5 * truth.servo_backlash_rad
 
         # ground: the vehicle's totals shared by the feet
-        n_feet = len(FOOT_POSITIONS_BODY_M)
+        n_feet = len(self._feet_m)
         self._foot_k = cfg.sim.ground_stiffness_n_m / n_feet
         self._foot_c = cfg.sim.ground_damping_n_s_m / n_feet
         self._foot_ct = FRICTION_DAMPING_FRACTION * self._foot_c
@@ -240,19 +267,20 @@ class Plant:
         x0, y0, z0 = scene.start_pos_enu_m
         a1, a2 = scene.start_alpha_rad
         weight_n = self._params.total_mass_kg * self._params.g_m_s2
-        foot_z = FOOT_POSITIONS_BODY_M[0][2]
+        foot_z = self._feet_m[0][2]
         rest_z = -foot_z - weight_n / cfg.sim.ground_stiffness_n_m
         airborne = z0 > -foot_z
         chi0 = (x0, y0, z0 if airborne else rest_z, 0.0, 0.0, scene.start_yaw_rad, a1, a2)
         self._q = [ops.full(v, shape) for v in chi0]
         self._dq = [ops.full(0.0, shape) for _ in range(8)]
         self._dd = [ops.full(0.0, shape) for _ in range(8)]
-        hover = min(weight_n / 4.0, rot.thrust_max_n) if airborne else 0.0
-        self._thrust = [ops.full(hover, shape) for _ in range(4)]
-        self._thrust_cmd = [ops.full(hover, shape) for _ in range(4)]
+        hover = [min(weight_n / 4.0, f_max) if airborne else 0.0 for f_max in self.rotor_thrust_max_n]
+        self._thrust = [ops.full(f, shape) for f in hover]
+        self._thrust_cmd = [ops.full(f, shape) for f in hover]
         self._joint_mode = JointMode.POSITION
         self._joint_goal = [ops.full(a1, shape), ops.full(a2, shape)]
         self._joint_current = [ops.full(0.0, shape), ops.full(0.0, shape)]
+        self._joint_motor_nm = [ops.full(0.0, shape), ops.full(0.0, shape)]
         self._on_ground = np.full(shape, not airborne) if shape else not airborne
 
         # wind, per trial
@@ -291,10 +319,17 @@ class Plant:
     # --- commands ------------------------------------------------------------------------------
 
     def set_rotor_thrust_cmd(self, thrust_n) -> None:
-        """Per-rotor thrust commands (..., 4), N, PX4 quad-X order; clipped to [0, thrust_max_n]."""
-        f_max = self.cfg.rotors.thrust_max_n
+        """Per-rotor thrust targets (..., 4), N, PX4 quad-X order; each clipped to its rotor's true maximum."""
         clip = self._ops.clip
-        self._thrust_cmd = [clip(v, 0.0, f_max) for v in _finite("thrust_n", thrust_n, self.batch_shape, 4)]
+        self._thrust_cmd = [clip(v, 0.0, f_max) for v, f_max in
+                            zip(_finite("thrust_n", thrust_n, self.batch_shape, 4), self.rotor_thrust_max_n)]
+
+    def set_motor_outputs(self, outputs) -> None:
+        """Normalised motor commands (..., 4), 0..1, PX4 quad-X order, as an autopilot's mixer
+        sends them: each rotor's true thrust per unit command (the truth's) turns them into thrust."""
+        clip = self._ops.clip
+        self._thrust_cmd = [clip(v, 0.0, 1.0) * f_max for v, f_max in
+                            zip(_finite("motor outputs", outputs, self.batch_shape, 4), self.rotor_thrust_max_n)]
 
     def set_joint_goal(self, mode: JointMode, value) -> None:
         """Current mode: goal currents (..., 2), A; position mode: goal angles (..., 2), rad."""
@@ -343,15 +378,17 @@ class Plant:
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
 
         # rotors: lag toward the (already clipped) commands, wrench in body axes
-        lag = self._lag_gain
-        t1, t2, t3, t4 = (t + lag * (c - t) for t, c in zip(self._thrust, self._thrust_cmd))
+        t1, t2, t3, t4 = (t + lag * (c - t) for t, c, lag in zip(self._thrust, self._thrust_cmd, self._lag_gains))
         self._thrust = [t1, t2, t3, t4]
-        a = self._half_span_m
+        (x1, y1), (x2, y2), (x3, y3), (x4, y4) = self._rotor_xy_m
         k_yaw = cfg.rotors.torque_ratio_m
-        fbz = t1 + t2 + t3 + t4
-        tbx = a * (t2 + t3 - t1 - t4)
-        tby = a * (t2 + t4 - t1 - t3)
         tbz = k_yaw * (t3 + t4 - t1 - t2)
+        if self._ground_effect:
+            g1, g2, g3, g4 = self._ground_effect_gains(ops, z, rot)
+            t1, t2, t3, t4 = g1 * t1, g2 * t2, g3 * t3, g4 * t4
+        fbz = t1 + t2 + t3 + t4
+        tbx = y1 * t1 + y2 * t2 + y3 * t3 + y4 * t4  # r × (0, 0, f) = (y f, −x f, 0)
+        tby = -(x1 * t1 + x2 * t2 + x3 * t3 + x4 * t4)
 
         # world force at the COM and world torque about it
         fwx = fwy = fwz = 0.0
@@ -366,7 +403,7 @@ class Plant:
 
         # ground contact at the feet
         lowest = None
-        for fx_b, fy_b, fz_b in FOOT_POSITIONS_BODY_M:
+        for fx_b, fy_b, fz_b in self._feet_m:
             zf = z + r20 * fx_b + r21 * fy_b + r22 * fz_b
             lowest = zf if lowest is None else ops.minimum(lowest, zf)
         touching = ops.any(lowest < 0.0)
@@ -386,10 +423,17 @@ class Plant:
         band = self._gripper_stage(trig, rot, (wx, wy, wz))
         dq = self._dq  # a capture changes the rates (momentum kept) and the model
 
-        # body wrench: rotors + Rᵀ (world force, world torque)
-        fbx = r00 * fwx + r10 * fwy + r20 * fwz
-        fby = r01 * fwx + r11 * fwy + r21 * fwz
-        fbz = fbz + r02 * fwx + r12 * fwy + r22 * fwz
+        if self._aero_on:
+            (afx, afy, afz), (dfx, dfy, dfz, dtx, dty, dtz, dt1, dt2) = self._aero(ops, trig, rot, fbz)
+            fwx, fwy, fwz = fwx + afx, fwy + afy, fwz + afz
+            tbx, tby, tbz, tau1, tau2 = tbx + dtx, tby + dty, tbz + dtz, tau1 + dt1, tau2 + dt2
+        else:
+            dfx = dfy = dfz = 0.0
+
+        # body wrench: rotors (+ the aerodynamic body forces) + Rᵀ (world force, world torque)
+        fbx = dfx + r00 * fwx + r10 * fwy + r20 * fwz
+        fby = dfy + r01 * fwx + r11 * fwy + r21 * fwz
+        fbz = fbz + dfz + r02 * fwx + r12 * fwy + r22 * fwz
         tbx = tbx + r00 * twx + r10 * twy + r20 * twz
         tby = tby + r01 * twx + r11 * twy + r21 * twz
         tbz = tbz + r02 * twx + r12 * twy + r22 * twz
@@ -422,6 +466,90 @@ class Plant:
 
     # --- forces --------------------------------------------------------------------------------
 
+    def _ground_effect_gains(self, ops, z, rot):
+        """Each rotor's thrust gain over the surface below it (Cheeseman & Bennett 1955, SRC):
+        1 / (1 − (R / 4d)²), d the rotor's height above the floor or, over it, a stand's top;
+        d is held at ≥ R/2 (gain ≤ 4/3), below which the formula is not meant to hold."""
+        aero = self.cfg.sim.aero
+        radius = aero.prop_radius_m
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+        hz = self._rotor_plane_z_m
+        gains = []
+        x, y = self._q[0], self._q[1]
+        for rx, ry in self._rotor_xy_m:
+            height = z + r20 * rx + r21 * ry + r22 * hz
+            for top_z, cx, cy in self._stand_tops:
+                px, py = x + r00 * rx + r01 * ry + r02 * hz, y + r10 * rx + r11 * ry + r12 * hz
+                over = (px - cx) ** 2 + (py - cy) ** 2 < aero.stand_top_radius_m ** 2
+                height = ops.where(over, height - top_z, height)
+            ratio = radius / (4.0 * ops.maximum(height, 0.5 * radius))
+            gains.append(1.0 / (1.0 - ratio * ratio))
+        return gains
+
+    def _aero(self, ops, trig, rot, rotor_thrust_n):
+        """Drag and the rotors' downwash (see ``AeroConfig``): the world force at the COM and the
+        body wrench + joint torques of the wake on the arm and on a held payload.
+
+        * bluff-body drag −½ρ·CdA·|v|·v (world) and the rotors' induced drag −c·(Σf/g)·v in
+          the rotor plane (body x, y) — both grow with speed;
+        * downwash: the fully developed wake of a rotor carries the dynamic pressure q = f/A
+          (momentum theory, SRC: v_wake = 2v_i, v_i² = f/(2ρA)); a link takes
+          κ·q·Cd·w per metre of its horizontal span that lies under the discs (body |x| within
+          the rotors' a ± R), downward in the body, at that span's middle — it grows with the arm
+          angle (none when the arm hangs straight down, most when it is level) and with thrust.
+        """
+        aero = self.cfg.sim.aero
+        dq = self._dq
+        vx, vy, vz = dq[0], dq[1], dq[2]
+        speed = ops.sqrt(vx * vx + vy * vy + vz * vz)
+        k_bluff = 0.5 * aero.air_density_kg_m3 * aero.body_drag_area_m2 * speed
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+        bvx = r00 * vx + r10 * vy + r20 * vz
+        bvy = r01 * vx + r11 * vy + r21 * vz
+        k_induced = aero.rotor_drag_per_s * rotor_thrust_n / self._params.g_m_s2
+        world = (-k_bluff * vx, -k_bluff * vy, -k_bluff * vz)
+
+        p = self._params
+        s1, c1, s12, c12 = trig[6:10]
+        sx, sz = p.shoulder_offset_m[0], p.shoulder_offset_m[2]
+        elbow = (sx - p.link1_length_m * s1, sz - p.link1_length_m * c1)
+        tip = (elbow[0] - p.link2_length_m * s12, elbow[1] - p.link2_length_m * c12)
+        pressure = self._downwash_k * rotor_thrust_n  # κ·Cd·w·q per metre of exposed span
+        f1, m1 = self._exposed_span(ops, (sx, sz), elbow)
+        f2, m2 = self._exposed_span(ops, elbow, tip)
+        down1, down2 = pressure * f1, pressure * f2
+        down_p = 0.0
+        if self._any_held and aero.arm_width_m > 0.0:
+            # a held cylinder lies along body y: its diameter spans body x, its length faces the wake
+            half = 0.5 * self._held_diameter_m
+            exposed, _ = self._exposed_span(ops, (tip[0] - half, tip[1]), (tip[0] + half, tip[1]))
+            down_p = pressure * exposed * (self._held_length_m / aero.arm_width_m)
+        # a downward body force F at (px, 0, pz): body torque y = px·F; joint torques from the
+        # joint to the point (d_x, d_z): τ = d_x·F (the _tip_wrench formula with f = (0, 0, −F))
+        p1x = sx + m1 * (elbow[0] - sx)
+        p2x = elbow[0] + m2 * (tip[0] - elbow[0])
+        down = down1 + down2 + down_p
+        tby = down1 * p1x + down2 * p2x + down_p * tip[0]
+        tau1 = down1 * (p1x - sx) + down2 * (p2x - sx) + down_p * (tip[0] - sx)
+        tau2 = down2 * (p2x - elbow[0]) + down_p * (tip[0] - elbow[0])
+        body = (-k_induced * bvx, -k_induced * bvy, -down, 0.0, tby, 0.0, tau1, tau2)
+        return world, body
+
+    def _exposed_span(self, ops, start, end):
+        """The horizontal span (m) of the segment start → end (body x, z) under the rotor discs
+        (body |x| within [a − R, a + R]), and where its middle lies along the segment (0..1)."""
+        lo, hi = self._wake_band_m
+        x0, x1 = start[0], end[0]
+        left, right = ops.minimum(x0, x1), ops.maximum(x0, x1)
+        front_lo, front_hi = ops.maximum(left, lo), ops.minimum(right, hi)
+        back_lo, back_hi = ops.maximum(left, -hi), ops.minimum(right, -lo)
+        front, back = ops.pos(front_hi - front_lo), ops.pos(back_hi - back_lo)
+        span = front + back
+        middle_x = (front * (front_lo + front_hi) + back * (back_lo + back_hi)) / (2.0 * ops.maximum(span, 1e-9))
+        run = x1 - x0
+        run = ops.where(run * run > 1e-18, run, 1e-9)
+        return span, ops.clip((middle_x - x0) / run, 0.0, 1.0)
+
     def _ground(self, ops, x, y, z, dx, dy, dz, wx, wy, wz, rot):
         """Total world force and torque (about the COM) of the feet on the floor, and on_ground."""
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
@@ -432,7 +560,7 @@ class Plant:
         owy = r10 * wx + r11 * wy + r12 * wz
         owz = r20 * wx + r21 * wy + r22 * wz
         feet = []
-        for fx_b, fy_b, fz_b in FOOT_POSITIONS_BODY_M:
+        for fx_b, fy_b, fz_b in self._feet_m:
             ox = r00 * fx_b + r01 * fy_b + r02 * fz_b
             oy = r10 * fx_b + r11 * fy_b + r12 * fz_b
             oz = r20 * fx_b + r21 * fy_b + r22 * fz_b
@@ -467,13 +595,14 @@ class Plant:
         j = self.cfg.joints
         stall, w0, kt = j.stall_torque_nm, j.max_speed_rad_s, j.torque_constant_nm_per_a
         out, currents = [], []
-        for alpha, rate, goal, (lo, hi) in ((a1, da1, self._joint_goal[0], j.alpha1_limits_rad),
-                                            (a2, da2, self._joint_goal[1], j.alpha2_limits_rad)):
+        servo_angles = self._servo_angles(ops, (a1, a2))
+        for alpha, servo, rate, goal, (lo, hi) in ((a1, servo_angles[0], da1, self._joint_goal[0], j.alpha1_limits_rad),
+                                                   (a2, servo_angles[1], da2, self._joint_goal[1], j.alpha2_limits_rad)):
             if self._joint_mode is JointMode.CURRENT:
                 demand = kt * ops.clip(goal, -j.current_limit_a, j.current_limit_a)
                 motor = ops.clip(demand, -stall * (1.0 + rate / w0), stall * (1.0 - rate / w0))
-            else:
-                duty = ops.clip(POSITION_DUTY_PER_RAD * (goal - alpha), -1.0, 1.0)
+            else:  # the servo closes its loop on its own encoder, at the output shaft
+                duty = ops.clip(POSITION_DUTY_PER_RAD * (goal - servo), -1.0, 1.0)
                 motor = stall * (duty - rate / w0)
             torque = motor - j.viscous_friction_nm_s * rate
             if ops.any((alpha > hi) | (alpha < lo)):  # an end stop
@@ -483,7 +612,18 @@ class Plant:
             currents.append(motor / kt)
             out.append(torque)
         self._joint_current = currents
+        self._joint_motor_nm = [currents[0] * kt, currents[1] * kt]
         return out[0], out[1]
+
+    def _servo_angles(self, ops, link_angles):
+        """Where each servo's output shaft (its encoder) is: the link plus the flex of the horn and
+        bracket under the last step's motor torque, plus half the backlash taken up in the torque's
+        direction (a smooth sign, ``BACKLASH_TORQUE_NM`` wide). Both lie outside the servo's loop."""
+        if not (self._servo_compliance or self._servo_half_backlash_rad):
+            return link_angles
+        return tuple(alpha + self._servo_compliance * motor
+                     + self._servo_half_backlash_rad * ops.tanh(motor / BACKLASH_TORQUE_NM)
+                     for alpha, motor in zip(link_angles, self._joint_motor_nm))
 
     def _note_ground(self, on_ground) -> None:
         before = self._on_ground
@@ -684,6 +824,8 @@ class Plant:
             self._held_object = np.where(mine, i, self._held_object)
             self._held_mass_kg = np.where(mine, obj.mass_kg, self._held_mass_kg)
             self._held_inertia_kgm2 = np.where(mine[..., None], cylinder_inertia_link2_kgm2(obj), self._held_inertia_kgm2)
+            self._held_diameter_m = np.where(mine, 2.0 * obj.radius_m, self._held_diameter_m)
+            self._held_length_m = np.where(mine, obj.length_m, self._held_length_m)
             self._record("payload_attached", mine, {"object": i, "mass_kg": obj.mass_kg})
         self._set_model()
         momentum = np.einsum("...ij,...j->...i", m_before, dchi)
@@ -806,6 +948,11 @@ class Plant:
     @property
     def rotor_thrust_n(self) -> np.ndarray:
         return self._columns(self._thrust)
+
+    @property
+    def servo_angle_rad(self) -> np.ndarray:
+        """(..., 2) where the servos' output shafts are (what their encoders read); the links are ``chi[..., 6:8]``."""
+        return self._columns(self._servo_angles(self._ops, self._q[6:8]))
 
     @property
     def joint_current_a(self) -> np.ndarray:

@@ -113,25 +113,40 @@ class MocapSensor:
 
 
 class ImuSensor:
-    """Gyro and accelerometer (specific force) in body FLU.
+    """Gyro and accelerometer (specific force), in the sensor's axes: body FLU turned by the
+    mounting's ``misalignment_rad`` (a rotation vector, the truth's).
 
     Each axis reads truth + a constant turn-on bias (drawn once, per axis N(0, ``*_bias_*``)) +
-    white noise (per sample N(0, ``*_noise_*``)). Samples are taken on the grid ``k / rate_hz``:
-    :meth:`sample` may be called every physics step; it makes a new sample (stamped with the call
-    time) when a grid instant has been reached, and otherwise returns the previous one unchanged.
+    white noise (per sample N(0, ``*_noise_*``)) + vibration: each rotor shakes the sensor at its
+    rotation rate ``rotor_hz_per_sqrt_n·√f`` along its own direction (drawn once), with an
+    amplitude proportional to its thrust f. A sample is the average over the sample period (as
+    PX4's integrated HIGHRES_IMU is), so a rotor's sinusoid arrives scaled by sinc(f·T) and
+    aliased to the sample rate. Samples are taken on the grid ``k / rate_hz``: :meth:`sample` may
+    be called every physics step; it makes a new sample (stamped with the call time) when a grid
+    instant has been reached, and otherwise returns the previous one unchanged.
     """
 
-    def __init__(self, cfg: ImuSensorConfig, rng: np.random.Generator, enabled: bool = True):
+    def __init__(self, cfg: ImuSensorConfig, rng: np.random.Generator, enabled: bool = True,
+                 misalignment_rad=(0.0, 0.0, 0.0)):
         self.cfg = cfg
         self.enabled = enabled
         self._rng = rng
         self.period_s = 1.0 / cfg.rate_hz
         self.gyro_bias_flu_rad_s = rng.normal(0.0, cfg.gyro_bias_rad_s, 3) if enabled else np.zeros(3)
         self.accel_bias_flu_m_s2 = rng.normal(0.0, cfg.accel_bias_m_s2, 3) if enabled else np.zeros(3)
+        rotvec = require_finite_array("misalignment_rad", misalignment_rad)
+        angle = float(np.linalg.norm(rotvec))
+        mount = np.r_[math.cos(0.5 * angle), rotvec * (math.sin(0.5 * angle) / angle if angle else 0.0)]
+        self._body_to_sensor = frames.quat_to_rotmat(mount).T
+        directions = rng.normal(size=(2, 4, 3)) if enabled else np.ones((2, 4, 3))
+        self._vibration_axes = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+        self._rotor_phase_rad = rng.uniform(0.0, 2.0 * math.pi, 4) if enabled else np.zeros(4)
+        self._last_sample_s: float | None = None
         self._next_sample = 0
         self._latest: ImuSample | None = None
 
-    def sample(self, t_s: float, gyro_true_flu: np.ndarray, specific_force_true_flu: np.ndarray) -> ImuSample:
+    def sample(self, t_s: float, gyro_true_flu: np.ndarray, specific_force_true_flu: np.ndarray,
+               rotor_thrust_n: np.ndarray | None = None) -> ImuSample:
         gyro = require_finite_array("gyro_true_flu", gyro_true_flu)
         accel = require_finite_array("specific_force_true_flu", specific_force_true_flu)
         if not self.enabled:
@@ -139,12 +154,31 @@ class ImuSensor:
             return self._latest
         if self._latest is None or t_s + _TIME_EPS_S >= self._next_sample * self.period_s:
             cfg, rng = self.cfg, self._rng
+            gyro_vib, accel_vib = self._vibration(t_s, rotor_thrust_n)
             self._latest = ImuSample(
                 t_s=t_s,
-                gyro_flu_rad_s=gyro + self.gyro_bias_flu_rad_s + rng.normal(0.0, cfg.gyro_noise_rad_s, gyro.shape),
-                accel_flu_m_s2=accel + self.accel_bias_flu_m_s2 + rng.normal(0.0, cfg.accel_noise_m_s2, accel.shape))
+                gyro_flu_rad_s=self._body_to_sensor @ gyro + gyro_vib + self.gyro_bias_flu_rad_s
+                + rng.normal(0.0, cfg.gyro_noise_rad_s, gyro.shape),
+                accel_flu_m_s2=self._body_to_sensor @ accel + accel_vib + self.accel_bias_flu_m_s2
+                + rng.normal(0.0, cfg.accel_noise_m_s2, accel.shape))
             self._next_sample = math.floor(t_s / self.period_s + _TIME_EPS_S) + 1
         return self._latest
+
+    def _vibration(self, t_s: float, rotor_thrust_n) -> tuple[np.ndarray, np.ndarray]:
+        """The rotors' shaking averaged over the last sample period: (gyro, accel)."""
+        elapsed = self.period_s if self._last_sample_s is None else t_s - self._last_sample_s
+        self._last_sample_s = t_s
+        if rotor_thrust_n is None:
+            return np.zeros(3), np.zeros(3)
+        thrust = np.maximum(np.asarray(rotor_thrust_n, dtype=float), 0.0)
+        freq_hz = self.cfg.rotor_hz_per_sqrt_n * np.sqrt(thrust)
+        self._rotor_phase_rad = (self._rotor_phase_rad + 2.0 * math.pi * freq_hz * elapsed) % (2.0 * math.pi)
+        span = freq_hz * self.period_s
+        # mean of sin over the period that ends at the present phase
+        mean_wave = np.sinc(span) * np.sin(self._rotor_phase_rad - math.pi * span) * thrust
+        gyro = self.cfg.vibration_gyro_rad_s_per_n * (mean_wave @ self._vibration_axes[0])
+        accel = self.cfg.vibration_accel_m_s2_per_n * (mean_wave @ self._vibration_axes[1])
+        return gyro, accel
 
 
 class JointEncoder:

@@ -49,6 +49,7 @@ from companion.types import (
 from .autopilot import Px4LikeAutopilot
 from .plant import Plant, Scene
 from .sensors import ImuSensor, JointEncoder, MocapSensor
+from .truth import TruthVehicle, nominal_truth
 
 AUTOPILOT_DIVIDER = 4
 OFFBOARD_FRESH_S = 0.5  # PX4 accepts OFFBOARD only with a setpoint younger than this
@@ -228,15 +229,17 @@ class SimWorld:
     """Plant + commander + sensors, advanced in fixed physics steps by :meth:`step_to`."""
 
     def __init__(self, cfg: VehicleConfig, scene: Scene, seed: int = 0,
-                 px4_params: dict[str, float] | None = None):
-        self.cfg = cfg
+                 px4_params: dict[str, float] | None = None, truth: TruthVehicle | None = None):
+        self.cfg = cfg  # the nominal vehicle: what the autopilot stand-in is configured for
+        self.truth = truth if truth is not None else nominal_truth(cfg)
         rng = np.random.default_rng(seed)
-        self.plant = Plant(cfg, scene, seed=int(rng.integers(2 ** 31)))
+        self.plant = Plant(cfg, scene, seed=int(rng.integers(2 ** 31)), truth=self.truth)
         self.autopilot = Px4LikeAutopilot(cfg)
         self.commander = Commander(self, px4_params)
         sensors_on = cfg.sim.sensors_enabled
         self.mocap_sensor = MocapSensor(cfg.sim.mocap, np.random.default_rng(rng.integers(2 ** 31)), enabled=sensors_on)
-        self.imu_sensor = ImuSensor(cfg.sim.imu, np.random.default_rng(rng.integers(2 ** 31)), enabled=sensors_on)
+        self.imu_sensor = ImuSensor(cfg.sim.imu, np.random.default_rng(rng.integers(2 ** 31)), enabled=sensors_on,
+                                    misalignment_rad=self.truth.imu_misalignment_rad)
         self.encoder = JointEncoder(cfg.sim.encoder)
         self.physics_dt_s = 1.0 / cfg.sim.physics_rate_hz
         self._imu_period_s = 1.0 / cfg.sim.imu.rate_hz
@@ -267,7 +270,8 @@ class SimWorld:
             if crossing:
                 self.mocap_sensor.record(plant.t_s, plant.pos_enu_m, plant.q_wxyz)
             if plant.t_s + 1e-12 >= self._next_imu_s:
-                self._imu = self.imu_sensor.sample(plant.t_s, plant.omega_flu_rad_s, plant.specific_force_flu_m_s2)
+                self._imu = self.imu_sensor.sample(plant.t_s, plant.omega_flu_rad_s, plant.specific_force_flu_m_s2,
+                                                   plant.rotor_thrust_n)
                 self._next_imu_s += self._imu_period_s
 
     # --- readings ---------------------------------------------------------------------------
@@ -295,7 +299,7 @@ class SimWorld:
 
     def joint_state(self) -> JointState:
         p = self.plant
-        return JointState(t_s=p.t_s, alpha_rad=self.encoder.measure(p.chi[6:8]), dalpha_rad_s=p.dchi[6:8].copy(),
+        return JointState(t_s=p.t_s, alpha_rad=self.encoder.measure(p.servo_angle_rad), dalpha_rad_s=p.dchi[6:8].copy(),
                           current_a=np.asarray(p.joint_current_a, dtype=float).copy())
 
     def set_spool_duty(self, duty: float) -> None:

@@ -130,7 +130,8 @@ def test_position_mode_holds_the_goal():
 
 def test_wind_pushes_the_free_vehicle_downwind():
     steady = (2.0, -1.0, 0.0)
-    windy = with_changes(CFG, sim=with_changes(CFG.sim, wind=with_changes(CFG.sim.wind, steady_n=steady, gust_std_n=0.0)))
+    windy = with_changes(CFG, sim=with_changes(CFG.sim, wind=with_changes(CFG.sim.wind, steady_n=steady, gust_std_n=0.0),
+                                               aero=with_changes(CFG.sim.aero, enabled=False)))
     plant = Plant(windy, AIR)
     plant.set_rotor_thrust_cmd(np.full(4, WEIGHT_N / 4))
     plant.step(100)
