@@ -28,6 +28,7 @@ from . import frames, safety
 from .config import VehicleConfig
 from .control import make_controller
 from .control.allocation import to_actuator_setpoint, to_attitude_setpoint, to_joint_command
+from .control.hover_thrust import HoverThrustEstimator
 from .errors import DeviceError, InputRejected, PreflightError
 from .estimation import PoseVerdict, StateEstimator
 from .loop import FixedRateLoop, LoopStats
@@ -117,6 +118,9 @@ class Companion:
         self.controller = make_controller(controller, cfg)
         self.output_mode = OutputMode(cfg.control.output_mode)
         self.estimator = StateEstimator(safety=cfg.safety)
+        self.hover_thrust = HoverThrustEstimator(cfg.control.hover_thrust_norm) \
+            if cfg.control.hover_thrust_estimator else None
+        self._thrust_z_norm = 0.0  # the vertical part of the collective last sent
         self.failsafe = FailsafeMachine(cfg.safety)
         self.log = log
         self.progress = progress
@@ -359,7 +363,10 @@ class Companion:
             return True
 
         out = self.controller.update(t_s, est.chi, est.dchi, ref.chi, ref.dchi, ref.ddchi)
-        setpoint = (to_actuator_setpoint if self.output_mode is OutputMode.TORQUE else to_attitude_setpoint)(out, self.cfg)
+        hover = self._hover_thrust_norm(dt, est, tel)
+        setpoint = (to_actuator_setpoint if self.output_mode is OutputMode.TORQUE else to_attitude_setpoint)(
+            out, self.cfg, hover)
+        self._thrust_z_norm = float(setpoint.thrust_norm) * float(frames.body_z_axis_from_euler(est.chi[3:6])[2])
         if self._landing():
             setpoint = await self._landing_setpoint(t_s, est, setpoint)
         # a command a device refuses is a failsafe reason for the next tick, not the end of the run:
@@ -388,6 +395,16 @@ class Companion:
         if not self._refused_commands and not self._refusing:  # logged when refusals begin, not every tick
             self._event("command refused", {"what": what, "why": str(exc)})
         self._refused_commands.append(f"{what} refused by the device ({exc})")
+
+    def _hover_thrust_norm(self, dt: float, est: StateEstimate, tel: VehicleTelemetry | None) -> float | None:
+        """Departure 4's estimate (None when it is off): fed the vertical specific force of the
+        latest IMU sample against the collective sent on the previous tick, in the air only."""
+        if self.hover_thrust is None:
+            return None
+        if tel is not None and tel.imu is not None:
+            up = frames.euler_zyx_to_rotmat(est.chi[3:6])[2] @ tel.imu.accel_flu_m_s2
+            self.hover_thrust.update(dt, self._thrust_z_norm, up, tel.in_air)
+        return float(self.hover_thrust.hover_thrust_norm)
 
     def _reasons(self, t_s: float, est: StateEstimate, tel, joints) -> list[str]:
         cfg = self.cfg.safety
@@ -508,13 +525,18 @@ class Companion:
             self._rows_true.append(np.asarray(true_chi, dtype=float).copy())
         if self.log is not None:
             step_index = self.sequencer.step_index if self.sequencer is not None else None
+            extra = {"failsafe": {"state": self.failsafe.state.value, "reason": self.failsafe.reason},
+                     "mocap_gate": self.estimator.stats.as_dict()}
+            if self.hover_thrust is not None:
+                extra["hover_thrust"] = {"hover_thrust_norm": float(self.hover_thrust.hover_thrust_norm),
+                                         "std": math.sqrt(float(self.hover_thrust.variance)),
+                                         "rejected": int(self.hover_thrust.rejected)}
             gripper = {"band_closed": spool.band_closed, "spool_angle_rad": spool.spool_angle_rad,
                        "spool_current_a": spool.current_a, "spool_duty": spool.duty} if spool is not None else None
             self.log.write_tick(t_s, estimate=est, reference=ref, true_chi=true_chi, true_dchi=true_dchi,
                                 control=out, setpoint=setpoint, joint_command=joint_command, gripper=gripper,
                                 step_index=step_index, tracked=tracked,
-                                extra={"failsafe": {"state": self.failsafe.state.value, "reason": self.failsafe.reason},
-                                       "mocap_gate": self.estimator.stats.as_dict()})
+                                extra=extra)
         if self.progress is not None and t_s >= self._next_progress_s:
             self._next_progress_s = t_s + PROGRESS_PERIOD_S
             self.progress({"t_s": t_s, "step": self.step if out is not None else "autopilot land",

@@ -253,6 +253,8 @@ class ControlConfig(Section):
     nominal_mass_kg: float = spec(2.89, lo=0.1, hi=50.0, basis="DER", doc="m̂ of the weight feed-forward: the vehicle without payload")
     max_tilt_rad: float = spec(0.6, lo=0.05, hi=1.4, basis="ASM")
     attitude_ref_filter_hz: float = spec(25.0, lo=0.0, hi=200.0, basis="ASM", doc="2nd-order differentiator of φd, θd; 0 = zero derivatives")
+    hover_thrust_estimator: bool = spec(True, basis="ASM", doc="departure 4: the hover thrust estimated in flight, as "
+                                        "PX4's MPC_USE_HTE (companion/control/hover_thrust.py); false: the configured value")
     adaptive: AdaptiveGains = _sub(AdaptiveGains)
     asmc: AsmcGains = _sub(AsmcGains)
     pid: PidGains = _sub(PidGains)

@@ -248,21 +248,26 @@ def _scalar_or_array(x: np.ndarray) -> float | np.ndarray:
     return float(x) if np.ndim(x) == 0 else x
 
 
-def to_attitude_setpoint(out: ControlOutput, cfg: VehicleConfig) -> AttitudeSetpoint:
+def to_attitude_setpoint(out: ControlOutput, cfg: VehicleConfig, hover_thrust_norm=None) -> AttitudeSetpoint:
     """Attitude mode: q_d from (φd, θd, ψd), thrust 0..1 through the hover-thrust calibration
-    ``thrust_norm = hover_thrust_norm · u1 / (m̂ g)``."""
-    per_n = cfg.control.hover_thrust_norm / (cfg.control.nominal_mass_kg * GRAVITY_M_S2)
+    ``thrust_norm = h · u1 / (m̂ g)``, h the configured ``hover_thrust_norm`` or, given, the
+    in-flight estimate (companion/control/hover_thrust.py)."""
+    hover = cfg.control.hover_thrust_norm if hover_thrust_norm is None else hover_thrust_norm
+    per_n = hover / (cfg.control.nominal_mass_kg * GRAVITY_M_S2)
     thrust = np.clip(np.asarray(out.thrust_n) * per_n, 0.0, 1.0)
     return AttitudeSetpoint(euler_zyx_to_quat(out.rpy_des_rad), _scalar_or_array(thrust), out.t_s)
 
 
-def to_actuator_setpoint(out: ControlOutput, cfg: VehicleConfig) -> ActuatorSetpoint:
+def to_actuator_setpoint(out: ControlOutput, cfg: VehicleConfig, hover_thrust_norm=None) -> ActuatorSetpoint:
     """Torque mode: normalised controls (module docstring) of what the mixer can deliver, so
-    that a saturated demand arrives at the autopilot already desaturated with roll/pitch first."""
+    that a saturated demand arrives at the autopilot already desaturated with roll/pitch first.
+    An in-flight hover-thrust estimate, given, scales the collective by its ratio to the
+    configured ``hover_thrust_norm``."""
     geo = rotor_geometry(cfg.rotors)
     thrust_n, torque = geo.wrench(mix_x(out.thrust_n, out.torque_body_flu_nm, cfg.rotors))
     torque_norm = np.clip(torque / geo.torque_full_scale_nm, -1.0, 1.0)
-    thrust_norm = np.clip(thrust_n / geo.thrust_full_scale_n, 0.0, 1.0)
+    calibration = 1.0 if hover_thrust_norm is None else np.asarray(hover_thrust_norm) / cfg.control.hover_thrust_norm
+    thrust_norm = np.clip(thrust_n / geo.thrust_full_scale_n * calibration, 0.0, 1.0)
     return ActuatorSetpoint(torque_norm, _scalar_or_array(thrust_norm), out.t_s)
 
 
