@@ -285,6 +285,8 @@ class ImuSensorConfig(Section):
     vibration_accel_m_s2_per_n: float = spec(0.15, lo=0.0, hi=10.0, basis="ASM", doc="per rotor, at its rotation rate, "
                                              "per newton of its thrust (imbalance ∝ ω² ∝ thrust): ≈ 1 m/s² each at hover")
     vibration_gyro_rad_s_per_n: float = spec(0.005, lo=0.0, hi=1.0, basis="ASM", doc="the same for the gyro")
+    blade_pass_ratio: float = spec(0.5, lo=0.0, hi=5.0, basis="ASM", doc="amplitude at twice the rotation rate "
+                                   "(two-blade pass) relative to the rotation rate's")
     rotor_hz_per_sqrt_n: float = spec(28.0, lo=1.0, hi=500.0, basis="ASM", doc="rotation rate per √thrust: ≈ 75 Hz "
                                       "(4500 rpm) for a 14\" prop at 7 N")
 

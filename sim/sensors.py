@@ -118,8 +118,9 @@ class ImuSensor:
 
     Each axis reads truth + a constant turn-on bias (drawn once, per axis N(0, ``*_bias_*``)) +
     white noise (per sample N(0, ``*_noise_*``)) + vibration: each rotor shakes the sensor at its
-    rotation rate ``rotor_hz_per_sqrt_n·√f`` along its own direction (drawn once), with an
-    amplitude proportional to its thrust f. A sample is the average over the sample period (as
+    rotation rate ``rotor_hz_per_sqrt_n·√f`` and at twice it (the blade pass, ``blade_pass_ratio``
+    of the amplitude) along its own direction (drawn once), with an amplitude proportional to its
+    thrust f. A sample is the average over the sample period (as
     PX4's integrated HIGHRES_IMU is), so a rotor's sinusoid arrives scaled by sinc(f·T) and
     aliased to the sample rate. Samples are taken on the grid ``k / rate_hz``: :meth:`sample` may
     be called every physics step; it makes a new sample (stamped with the call time) when a grid
@@ -174,8 +175,11 @@ class ImuSensor:
         freq_hz = self.cfg.rotor_hz_per_sqrt_n * np.sqrt(thrust)
         self._rotor_phase_rad = (self._rotor_phase_rad + 2.0 * math.pi * freq_hz * elapsed) % (2.0 * math.pi)
         span = freq_hz * self.period_s
-        # mean of sin over the period that ends at the present phase
-        mean_wave = np.sinc(span) * np.sin(self._rotor_phase_rad - math.pi * span) * thrust
+        # the mean of each harmonic's sine over the period that ends at the present phase: the
+        # rotation rate (imbalance) and the two-blade pass at twice it
+        phase = self._rotor_phase_rad
+        mean_wave = (np.sinc(span) * np.sin(phase - math.pi * span)
+                     + self.cfg.blade_pass_ratio * np.sinc(2.0 * span) * np.sin(2.0 * (phase - math.pi * span))) * thrust
         gyro = self.cfg.vibration_gyro_rad_s_per_n * (mean_wave @ self._vibration_axes[0])
         accel = self.cfg.vibration_accel_m_s2_per_n * (mean_wave @ self._vibration_axes[1])
         return gyro, accel

@@ -146,6 +146,75 @@ def test_wind_pushes_the_free_vehicle_downwind():
     assert np.abs(calm.vel_enu_m_s).max() < 1e-9
 
 
+# --- aerodynamics and the truth vehicle ------------------------------------------------------------
+
+STILL_AIR = with_changes(CFG, sim=with_changes(CFG.sim, wind=with_changes(CFG.sim.wind, steady_n=(0.0, 0.0, 0.0),
+                                                                          gust_std_n=0.0)))
+
+
+def _vertical_accel(cfg, z_m, alpha=HANGING):
+    plant = Plant(cfg, Scene(start_pos_enu_m=(0.0, 0.0, z_m), start_alpha_rad=alpha))
+    plant.set_rotor_thrust_cmd(np.full(4, WEIGHT_N / 4))
+    plant.step(1)
+    return plant.ddchi[2]
+
+
+def test_ground_effect_lifts_by_cheeseman_bennett_near_the_floor():
+    aero = CFG.sim.aero
+    no_ground_effect = with_changes(STILL_AIR, sim=with_changes(STILL_AIR.sim, aero=with_changes(aero, ground_effect=False)))
+    for z_m in (0.40, 1.0):
+        lift = _vertical_accel(STILL_AIR, z_m) - _vertical_accel(no_ground_effect, z_m)
+        gain = 1.0 / (1.0 - (aero.prop_radius_m / (4.0 * (z_m + aero.rotor_plane_height_m))) ** 2)
+        assert lift * CFG.total_mass_kg == pytest.approx((gain - 1.0) * WEIGHT_N, rel=1e-6)
+
+
+def test_downwash_presses_a_level_arm_and_spares_a_hanging_one():
+    aero = with_changes(CFG.sim.aero, ground_effect=False)
+    wake_only = with_changes(STILL_AIR, sim=with_changes(STILL_AIR.sim, aero=aero))
+    level = (math.pi / 2, 0.0)  # the arm along body −x, under the rear rotors' discs
+    assert _vertical_accel(wake_only, 3.0) == pytest.approx(_vertical_accel(CALM, 3.0), abs=1e-12)
+
+    def wake_wrench(alpha):
+        plant = Plant(wake_only, Scene(start_pos_enu_m=(0.0, 0.0, 3.0), start_alpha_rad=alpha))
+        trig, rot, _ = plant._pose_terms()
+        return plant._aero(plant._ops, trig, rot, WEIGHT_N)[1]  # at rest: no drag, the wake alone
+
+    half_span = CFG.rotors.arm_length_m / math.sqrt(2)
+    exposed = (CFG.link1.length_m + CFG.link2.length_m) - (half_span - aero.prop_radius_m)
+    q = (WEIGHT_N / 4) / (math.pi * aero.prop_radius_m ** 2)
+    expected_n = aero.downwash_exposure * aero.drag_coefficient * aero.arm_width_m * q * exposed
+    _, _, down, _, pitch, _, tau1, tau2 = wake_wrench(level)
+    assert -down == pytest.approx(expected_n, rel=1e-9)
+    assert tau1 < 0.0 and tau2 < 0.0 and pitch < 0.0  # with gravity: folds the arm down, the nose up
+    half_down = -wake_wrench((math.pi / 4, 0.0))[2]
+    assert 0.0 < half_down < -down  # grows with the arm's angle
+
+
+def test_servo_flex_and_backlash_lie_outside_the_encoder():
+    from sim.truth import nominal_truth
+    import dataclasses
+
+    truth = dataclasses.replace(nominal_truth(CALM), servo_compliance_rad_per_nm=0.02, servo_backlash_rad=0.004)
+    plant = Plant(CALM, Scene(start_alpha_rad=(1.2, 0.3)), truth=truth)
+    plant.set_joint_goal(JointMode.POSITION, np.array([1.2, 0.3]))
+    plant.step(2000)
+    motor = plant.joint_current_a * CFG.joints.torque_constant_nm_per_a
+    expected = plant.chi[6:8] + 0.02 * motor + 0.002 * np.tanh(motor / 0.02)
+    np.testing.assert_allclose(plant.servo_angle_rad, expected, atol=1e-4)
+    # the servo holds its own shaft at the goal; the link sags below it by the flex
+    assert abs(plant.servo_angle_rad[0] - 1.2) < abs(plant.chi[6] - 1.2)
+    assert abs(plant.chi[6] - plant.servo_angle_rad[0]) > math.radians(0.3)
+
+
+def test_a_rotor_of_the_truth_vehicle_gives_its_own_thrust_per_command():
+    from sim.truth import randomized_truth
+
+    truth = randomized_truth(CFG, 11)
+    plant = Plant(CALM, AIR, truth=truth)
+    plant.set_motor_outputs(np.full(4, 0.5))
+    np.testing.assert_allclose(plant._thrust_cmd, 0.5 * CFG.rotors.thrust_max_n * np.array(truth.rotor_thrust_scale))
+
+
 # --- grasp, carry, release ---------------------------------------------------------------------------
 
 def grasp(plant: Plant, steps: int = 400) -> None:

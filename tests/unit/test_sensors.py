@@ -206,6 +206,37 @@ def test_imu_disabled_gives_exact_truth_every_call():
         np.testing.assert_array_equal(s.accel_flu_m_s2, [0.0, 0.0, 9.8])
 
 
+QUIET_IMU = with_changes(IMU, gyro_noise_rad_s=0.0, gyro_bias_rad_s=0.0, accel_noise_m_s2=0.0, accel_bias_m_s2=0.0)
+
+
+def test_a_misaligned_imu_reads_the_body_rates_in_its_own_axes():
+    tilt = np.array([0.01, -0.02, 0.005])
+    imu = ImuSensor(with_changes(QUIET_IMU, vibration_accel_m_s2_per_n=0.0, vibration_gyro_rad_s_per_n=0.0), rng(),
+                    misalignment_rad=tilt)
+    gyro, accel = np.array([0.3, -0.1, 0.2]), np.array([0.0, 0.0, 9.81])
+    s = imu.sample(0.0, gyro, accel, rotor_thrust_n=np.full(4, 7.0))
+    mount = frames.quat_to_rotmat(np.r_[math.cos(np.linalg.norm(tilt) / 2),
+                                        tilt / np.linalg.norm(tilt) * math.sin(np.linalg.norm(tilt) / 2)])
+    np.testing.assert_allclose(s.gyro_flu_rad_s, mount.T @ gyro, atol=1e-12)
+    np.testing.assert_allclose(s.accel_flu_m_s2, mount.T @ accel, atol=1e-12)
+    # the gravity vector leans by the mounting error: what a level vehicle's IMU would report
+    assert math.degrees(math.acos(s.accel_flu_m_s2[2] / 9.81)) == pytest.approx(
+        math.degrees(math.hypot(tilt[0], tilt[1])), rel=1e-3)
+
+
+def test_rotor_vibration_grows_with_thrust_and_is_averaged_over_each_sample():
+    thrust = np.array([6.5, 7.0, 7.5, 8.0])  # distinct rates: the rotors' shaking adds in power
+    imu = ImuSensor(QUIET_IMU, rng(3))
+    n = 20000
+    accel = np.array([imu.sample(k / IMU.rate_hz, np.zeros(3), np.zeros(3), thrust).accel_flu_m_s2 for k in range(n)])
+    span = IMU.rotor_hz_per_sqrt_n * np.sqrt(thrust) / IMU.rate_hz
+    power = (IMU.vibration_accel_m_s2_per_n * thrust) ** 2 * (np.sinc(span) ** 2
+                                                             + IMU.blade_pass_ratio ** 2 * np.sinc(2 * span) ** 2) / 2
+    assert np.mean(np.sum(accel ** 2, axis=1)) == pytest.approx(power.sum(), rel=0.05)
+    still = ImuSensor(QUIET_IMU, rng(3))
+    np.testing.assert_array_equal(still.sample(0.0, np.zeros(3), np.zeros(3), np.zeros(4)).accel_flu_m_s2, 0.0)
+
+
 # --- joint encoder ----------------------------------------------------------------------------
 
 def test_encoder_quantises_to_4096_counts_per_turn():
