@@ -1,8 +1,9 @@
 """The simulated UAM: the true vehicle, integrated at a fixed step.
 
 Rigid-body dynamics are the Euler–Lagrange model of ``companion/model.py`` with the *true*
-parameters (the grasped object's mass attaches at the tip while the band holds it; the
-controllers never see that). Integration is semi-implicit Euler at ``cfg.sim.physics_rate_hz``
+parameters: those of the ``TruthVehicle`` (sim/truth.py; the nominal vehicle file when none is
+given), and the grasped object's mass at the tip while the band holds it. The controllers never
+see either. Integration is semi-implicit Euler at ``cfg.sim.physics_rate_hz``
 (1 kHz by default): χ̇ ← χ̇ + dt·χ̈(χ, χ̇, forces), then χ ← χ + dt·χ̇.
 
 Forces, all evaluated at the start of each step:
@@ -15,9 +16,19 @@ Forces, all evaluated at the start of each step:
       3      ( a,  a)   CW                  +k·f3
       4      (−a, −a)   CW                  +k·f4
 
-  per-rotor command clipped to [0, thrust_max_n], first-order lag ``time_constant_s`` (exact
-  discretisation), thrust along body +z at the rotor, ``k = torque_ratio_m``. The rotor wrench
-  is applied in body axes, the same generalised forces as τp = R·[0, 0, Σf], τq = Wᵀ τ_body.
+  positions taken from the true COM (the truth's ``com_offset_m``); an autopilot's normalised
+  motor commands (``set_motor_outputs``) become thrust targets through each rotor's true thrust
+  per unit command (``thrust_max_n`` × the truth's ``rotor_thrust_scale``), clipped to that
+  maximum; first-order lag with each rotor's true time constant (exact discretisation); thrust
+  along body +z at the rotor, ``k = torque_ratio_m``. The rotor wrench is applied in body axes,
+  the same generalised forces as τp = R·[0, 0, Σf], τq = Wᵀ τ_body.
+* **Aerodynamics** (``cfg.sim.aero``, with the disturbances): each rotor's thrust gains by
+  Cheeseman–Bennett's ground effect over the floor and over a lying object's stand; bluff-body
+  and rotor (induced) drag grow with speed; the rotors' wake presses on the arm and on a held
+  payload in proportion to thrust and to the span that lies under the discs, so it grows with the
+  arm's angle (``_aero``). A held payload does not swing: the band wraps the cylinder around its
+  own axis, so the object's COM sits at the band centre and a rotation of it inside the band
+  moves no mass (DER); a grasp that slips is the break-away below.
 * **Ground**: a penalty spring-damper with friction at the four landing-gear feet
   (``FOOT_POSITIONS_BODY_M``). ``cfg.sim.ground_stiffness_n_m`` / ``ground_damping_n_s_m`` are
   the whole vehicle's, shared equally by the four feet (ASM: per-foot damping of the full value
@@ -38,7 +49,10 @@ Forces, all evaluated at the start of each step:
     800 → K_PP = 800/128 PWM units per pulse, I and D gains 0 (SRC: e-Manual, control table
     and gain conversion), PWM limit 885 = 100 % (SRC), 4096 pulses per turn (SRC); the PWM
     duty d drives the motor as τ = τ_stall (d − ω/ω0) (ASM: a DC motor at its supply voltage).
-    Current Limit applies only in the current-based modes (SRC), so not here.
+    Current Limit applies only in the current-based modes (SRC), so not here. The servo closes
+    its loop on its encoder at the output shaft; the link sits off it by the truth's horn and
+    bracket flex (compliance × motor torque) and half its gear backlash taken up in the
+    torque's direction, and the encoder (``servo_angle_rad``) is what the arm's driver reads.
 
 * **Object and gripper**: the scene's objects sit still on their supports. When the band centre
   (the tip of link 2) is near one, ``sim.gripper.band_contact`` gives the compressive contact;
