@@ -218,8 +218,17 @@ class AdaptiveGains(Section):
     attitude_from_force: bool = spec(True, basis="ASM", doc="departure 2: u1, φd, θd from the world force (off: the mission's roll/pitch, which cannot translate)")
     k_hat_max: float = spec(1e3, lo=1.0, hi=1e9, basis="ASM", doc="anti-windup clamp while saturated")
     gain_units: str = spec("inertia", choices=("inertia", "physical"), basis="ASM",
-                           doc="departure 3: 'inertia' reads Λ and ρ per unit of the nominal inertia of each DOF "
-                               "(τ = D·(−Λs − ρ s/√(‖s‖²+δ))); 'physical' applies them in N and N·m as printed")
+                           doc="departure 3: 'inertia' reads Λ and ρ per unit of the nominal inertia on x, y, z and "
+                               "the joints (τ = D·(−Λs − ρ s/√(‖s‖²+δ))); 'physical' is the printed law, in N and N·m "
+                               "(departures 3, 5, 6 off)")
+    attitude_gain_units: str = spec("physical", choices=("physical", "inertia"), basis="DER",
+                                    doc="departure 3 on φ, θ, ψ: 'physical' reads Λ, ρ as printed in N·m (Λθ/J ≈ 21 s⁻¹: "
+                                        "the inner loop, inside the rotors' 25 s⁻¹); 'inertia' per unit of nominal inertia "
+                                        "like x, y, z (≈ 1.3 rad/s, tips over in torque mode); only with gain_units = 'inertia'")
+    moment_feedforward: bool = spec(True, basis="ASM", doc="departure 5, torque mode: the nominal gravity moment ĝq(χ) "
+                                    "(no payload) on φ, θ, ψ; off with gain_units = 'physical'")
+    attitude_integrator: bool = spec(True, basis="ASM", doc="departure 6, torque mode: −K_I∫s dt on φ, θ, ψ with PX4's "
+                                     "MC_*RATE_I and MC_*_INT_LIM through the torque normalisation; off with gain_units = 'physical'")
 
 
 @dataclass(frozen=True)

@@ -236,7 +236,8 @@ class Daemon:
                                                        seed=self.seed, realtime=True, site=self.site))
             log = FlightLog(run_dir / "flight.mcap", metadata={
                 "mission": name, "controller": self.controller, "backend": self.backend, "seed": self.seed,
-                "output_mode": self.cfg.control.output_mode, "vehicle": self.cfg.name, "takeover": takeover})
+                "output_mode": self.cfg.control.output_mode, "joint_mode": self.cfg.joints.mode, "vehicle": self.cfg.name,
+                "takeover": takeover})
             companion = Companion(self.cfg, mission, backend.ports, controller=self.controller, log=log,
                                   truth=backend.truth)
             flight = _Flight(mission_id=name, companion=companion, run_dir=run_dir, takeover=takeover,
@@ -259,7 +260,7 @@ class Daemon:
             with stack:
                 result = await flight.companion.run()
             summary = summarize(result, mission=flight.mission_id, backend=self.backend, controller=self.controller,
-                                output_mode=self.cfg.control.output_mode, seed=self.seed,
+                                output_mode=self.cfg.control.output_mode, joint_mode=self.cfg.joints.mode, seed=self.seed,
                                 wall_time_s=time.monotonic() - wall0, log_path=flight.run_dir / "flight.mcap",
                                 truth=flight.truth)
         except AerograspError as exc:

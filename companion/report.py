@@ -11,6 +11,11 @@
   ``asmc`` beside the paper's. A row with a caveat (a partial log, a flight that did not hold the
   object) is marked ``*`` with a note below the table, and no reduction is computed against it:
   tracking errors of a loaded and an unloaded flight, or of a whole and a partial one, do not compare.
+* :func:`closed_by` — which loop closed each DOF column: the controller's ``law``, the
+  ``autopilot`` (attitude mode: it closes φ and θ, and ψ too, since only ψd is sent), or the
+  ``servo loop`` (the joints in position mode). Every table prints it as a row, and a column the
+  law did not close gets no % reduction ("—", the reason below): the same loop flew it under both
+  controllers, so its error says nothing about them.
 * :func:`controller_comparison` — the ``compare`` command's table and JSON from each flight's summary.
 * :func:`error_figure` — error vs time, one subplot per DOF, every run overlaid, the grasp instant
   of each run marked (the paper's Figs. 6–11).
@@ -18,9 +23,11 @@
   what each log covers (where it ends, which mission steps and events it reaches).
 
 A run's label and paper table come from the log's ``run`` metadata: ``controller`` (``adaptive``,
-``asmc``, ``pid``), ``mission`` and optionally ``label``. The grasp instant is the first
-``grasped`` event (the sequencer's action), else the first rise of the gripper channel's
-``band_closed``. Matplotlib is used through the Agg canvas only (no pyplot, no global backend).
+``asmc``, ``pid``), ``mission`` and optionally ``label``; what closed each column from its
+``output_mode`` and ``joint_mode`` (when absent, :data:`DEFAULT_OUTPUT_MODE` and
+:data:`DEFAULT_JOINT_MODE`). The grasp instant is the first ``grasped`` event (the sequencer's
+action), else the first rise of the gripper channel's ``band_closed``. Matplotlib is used through
+the Agg canvas only (no pyplot, no global backend).
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .errors import LogError
+from .errors import LogError, field_error
 from .flightlog import FlightRecord, dumps_json_safe, read_log, to_json_safe
 from .frames import wrap_angle
 
@@ -61,6 +68,10 @@ PAPER_REDUCTIONS = {"pick-and-place": PAPER_TABLE_I_PRINTED_REDUCTION_PCT}
 NO_PAPER_REDUCTION = "none: the paper prints no reduction for this mission"
 NOT_HELD = "not a comparison: flight did not hold the object"
 RUN_LOG_NAME = "flight.mcap"
+
+LAW, AUTOPILOT, SERVO_LOOP = "law", "autopilot", "servo loop"
+DEFAULT_OUTPUT_MODE = "attitude"  # the shipped mode, for a log or summary that does not say
+DEFAULT_JOINT_MODE = "position"
 
 FIGURE_SIZE_IN = (8.0, 6.0)
 FIGURE_DPI = 100  # 800 × 600 px
@@ -96,6 +107,46 @@ def rms_per_dof(chi, chi_ref, tracked=None) -> dict[str, float]:
     return out
 
 
+def closed_by(output_mode: str, joint_mode: str) -> dict[str, str]:
+    """What closed each DOF column (keys ``DOF_KEYS``): ``"law"``, ``"autopilot"`` or ``"servo loop"``.
+
+    x, y, z are always the law's. In attitude mode the autopilot closes φ, θ and ψ (the law's yaw
+    term is not sent, only ψd; companion/control/adaptive.py); in torque mode the law closes all
+    three. The joints are the law's in current mode (its τα as Goal Current) and the servos' own
+    position loops' in position mode."""
+    if output_mode not in ("attitude", "torque"):
+        raise field_error("output_mode", output_mode, "must be 'attitude' or 'torque'")
+    if joint_mode not in ("position", "current"):
+        raise field_error("joint_mode", joint_mode, "must be 'position' or 'current'")
+    attitude = LAW if output_mode == "torque" else AUTOPILOT
+    joints = LAW if joint_mode == "current" else SERVO_LOOP
+    return dict(zip(DOF_KEYS, (LAW, LAW, LAW, attitude, attitude, attitude, joints, joints)))
+
+
+def closed_by_of(run: Mapping) -> dict[str, str]:
+    """:func:`closed_by` of a log's ``run`` metadata or a flight summary."""
+    return closed_by(str(run.get("output_mode") or DEFAULT_OUTPUT_MODE), str(run.get("joint_mode") or DEFAULT_JOINT_MODE))
+
+
+def withheld_reduction(closers: Mapping[str, Mapping[str, str]], baseline: str = "asmc",
+                       proposed: str = "adaptive") -> dict[str, str]:
+    """The columns whose % reduction is not a controller result, each with why: a loop other than
+    the law closed it in either row (none unless both rows are there)."""
+    out: dict[str, str] = {}
+    if not {proposed, baseline} <= closers.keys():
+        return out
+    for key in DOF_KEYS:
+        loops = {label: closers[label][key] for label in (proposed, baseline)}
+        if set(loops.values()) == {LAW}:
+            continue
+        if len(set(loops.values())) == 1:
+            out[key] = f"closed by the {next(iter(loops.values()))} under both controllers: not a controller result"
+        else:
+            out[key] = "closed by " + " and ".join(f"the {loop} for {label}" for label, loop in loops.items()) + \
+                ": not like for like"
+    return out
+
+
 def percent_reduction(baseline: Mapping[str, float], proposed: Mapping[str, float]) -> dict[str, float]:
     """100·(baseline − proposed)/baseline per DOF, exact; NaN where the baseline error is zero."""
     return {k: 100.0 * (baseline[k] - proposed[k]) / baseline[k] if baseline[k] else math.nan for k in DOF_KEYS}
@@ -108,8 +159,16 @@ def truncate(value: float, decimals: int = 1) -> float:
     return math.floor(value * scale + 1e-9) / scale
 
 
-def _fmt(value: float, decimals: int) -> str:
-    return f"{value:.{decimals}f}" if math.isfinite(value) else "—"
+def _fmt(value: float | None, decimals: int) -> str:
+    return f"{value:.{decimals}f}" if value is not None and math.isfinite(value) else "—"
+
+
+def _withheld_lines(withheld: Mapping[str, str]) -> list[str]:
+    """The reason under the reduction row for each group of columns shown "—" for the same reason."""
+    by_reason: dict[str, list[str]] = {}
+    for key, why in withheld.items():
+        by_reason.setdefault(why, []).append(key)
+    return [f"— in % reduction, {', '.join(keys)}: {why}" for why, keys in by_reason.items()]
 
 
 def _rms_decimals(key: str) -> int:
@@ -132,25 +191,40 @@ def paper_reduction(mission_id: str) -> dict[str, float] | None:
 
 
 def comparable_reduction(rows: Mapping[str, Mapping[str, float]], caveats: Mapping[str, str],
-                         baseline: str = "asmc", proposed: str = "adaptive") -> dict[str, float]:
-    """The % reduction of ``proposed`` against ``baseline``; empty unless both rows are present and
-    neither has a caveat."""
+                         baseline: str = "asmc", proposed: str = "adaptive",
+                         withheld: Mapping[str, str] | None = None) -> dict[str, float | None]:
+    """The % reduction of ``proposed`` against ``baseline``, None in the ``withheld`` columns; empty
+    unless both rows are present and neither has a caveat."""
     if baseline in rows and proposed in rows and not {baseline, proposed} & caveats.keys():
-        return percent_reduction(rows[baseline], rows[proposed])
+        reduction = percent_reduction(rows[baseline], rows[proposed])
+        return {k: None if k in (withheld or {}) else v for k, v in reduction.items()}
     return {}
+
+
+def _closed_by_lines(closers: Mapping[str, Mapping[str, str]], label_width: int) -> list[str]:
+    """One "closed by" row when every run was closed alike, else one per run."""
+    distinct = {tuple(c[k] for k in DOF_KEYS) for c in closers.values()}
+    titled = [("closed by", next(iter(closers.values())))] if len(distinct) == 1 else \
+        [(f"closed by, {label}", c) for label, c in closers.items()]
+    return [f"{title:<{label_width}}" + "".join(f"{c[k]:>12}" for k in DOF_KEYS) for title, c in titled]
 
 
 def comparison_table(rows: Mapping[str, Mapping[str, float]], *, paper_rows: Mapping[str, Mapping[str, float]] | None = None,
                      baseline: str = "asmc", proposed: str = "adaptive",
-                     paper_reduction: Mapping[str, float] | None = None, caveats: Mapping[str, str] | None = None) -> str:
+                     paper_reduction: Mapping[str, float] | None = None, caveats: Mapping[str, str] | None = None,
+                     closers: Mapping[str, Mapping[str, str]] | None = None) -> str:
     """RMS per DOF of each run; the % reduction of ``proposed`` against ``baseline`` (when both are
     present) beside the paper's printed one (``paper_reduction``, None where the paper prints none);
     the paper's own rows when ``paper_rows`` is given. ``caveats`` maps a row's label to why it is
     not like for like: the row is marked ``*``, the reason printed below the table, and no reduction
-    is computed against it."""
+    is computed against it. ``closers`` maps a row's label to :func:`closed_by` of its flight: the
+    table says which loop closed each column, and a column the law did not close gets "—" for a
+    reduction, with the reason below."""
     caveats = {label: why for label, why in (caveats or {}).items() if label in rows}
+    closers = {label: c for label, c in (closers or {}).items() if label in rows}
     names = {label: f"{label} *" if label in caveats else label for label in rows}
-    label_width = max([len("% reduction, paper (printed)")] + [len(n) + 8 for n in names.values()])
+    label_width = max([len("% reduction, paper (printed)")] + [len(n) + 8 for n in names.values()]
+                      + [len(f"closed by, {label}") for label in closers])
     head = " " * label_width + "".join(f"{k:>12}" for k in DOF_KEYS)
     title = "RMS tracking error over the tracked window (end of take-off to start of landing)"
     if caveats:
@@ -158,11 +232,15 @@ def comparison_table(rows: Mapping[str, Mapping[str, float]], *, paper_rows: Map
     lines = [title, head]
     for label, rms in rows.items():
         lines.append(f"{names[label]:<{label_width}}" + "".join(f"{_fmt(rms[k], _rms_decimals(k)):>12}" for k in DOF_KEYS))
+    if closers:
+        lines += _closed_by_lines(closers, label_width)
+    withheld = withheld_reduction(closers, baseline, proposed)
     if baseline in rows and proposed in rows:
         ours_label = f"% reduction, {proposed} vs {baseline}"
-        ours = comparable_reduction(rows, caveats, baseline, proposed)
+        ours = comparable_reduction(rows, caveats, baseline, proposed, withheld)
         if ours:
             lines.append(f"{ours_label:<{label_width}}" + "".join(f"{_fmt(ours[k], 2):>12}" for k in DOF_KEYS))
+            lines += _withheld_lines(withheld)
         else:
             marked = " and ".join(label for label in (proposed, baseline) if label in caveats)
             lines.append(f"{ours_label:<{label_width}}  not computed: {marked} marked *")
@@ -202,11 +280,14 @@ def controller_comparison(mission_id: str, flights: Mapping[str, Mapping], *, gr
     never held the object flew a different load and is not a comparison."""
     caveats = {c: why for c, s in flights.items() if (why := flight_caveat(s, grasp_expected)) is not None}
     rms = {c: s["rms"] for c, s in flights.items()}
+    closers = {c: closed_by_of(s) for c, s in flights.items()}
+    withheld = withheld_reduction(closers)
     table = comparison_table(rms, paper_rows=paper_rows(mission_id), paper_reduction=paper_reduction(mission_id),
-                             caveats=caveats)
+                             caveats=caveats, closers=closers)
     rows = {c: {"rms": s["rms"], "outcome": s["outcome"], "caveat": caveats.get(c),
                 "grasp": {"triggered": s["grasp"]["triggered"], "held": s["grasp"]["held"]}} for c, s in flights.items()}
-    summary = {"mission": mission_id, "rows": rows, "reduction_pct": comparable_reduction(rms, caveats)}
+    summary = {"mission": mission_id, "rows": rows, "closed_by": closers,
+               "reduction_pct": comparable_reduction(rms, caveats, withheld=withheld), "reduction_withheld": withheld}
     return Comparison(table=table, caveats=caveats, summary=summary)
 
 
@@ -434,7 +515,9 @@ def report_from_logs(paths: Sequence[str | Path], out_dir: str | Path, labels: S
     mission_names = {m.partition(":")[0] for m in missions}
     paper = {label: row for m in dict.fromkeys(missions) for label, row in paper_rows(m).items()}
     rows = {run.label: run.rms for run in runs}
-    table = comparison_table(rows, paper_rows=paper, caveats=notes,
+    closers = {run.label: closed_by_of(record.run) for run, record in zip(runs, records)}
+    withheld = withheld_reduction(closers)
+    table = comparison_table(rows, paper_rows=paper, caveats=notes, closers=closers,
                              paper_reduction=paper_reduction(missions[0]) if len(mission_names) == 1 else None)
     table_path = out / "rms_table.txt"
     table_path.write_text(table, encoding="utf-8")
@@ -444,7 +527,8 @@ def report_from_logs(paths: Sequence[str | Path], out_dir: str | Path, labels: S
         figures.append(save_png(fig, out / f"errors_{group}.png"))
     summary = to_json_safe({
         "source": source, "mission": missions[0], "partial": any(r.truncated for r in records),
-        "rows": rows, "reduction_pct": comparable_reduction(rows, notes),
+        "rows": rows, "closed_by": closers, "reduction_pct": comparable_reduction(rows, notes, withheld=withheld),
+        "reduction_withheld": withheld,
         "runs": {run.label: {
             "log": str(record.path), "controller": record.run.get("controller"), "mission": mission,
             "truncated": record.truncated, "truncation": coverage.truncation, "log_span_s": list(coverage.span_s),

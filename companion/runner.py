@@ -20,7 +20,8 @@ from . import __version__
 from .app import Companion, RunResult
 from .config import SiteConfig, VehicleConfig, load_vehicle
 from .flightlog import FlightLog, dumps_json_safe
-from .report import DOF_KEYS, comparison_table, controller_comparison, find_logs, report_from_log, report_from_logs
+from .report import (DOF_KEYS, closed_by_of, comparison_table, controller_comparison, find_logs, report_from_log,
+                     report_from_logs)
 from .report import paper_rows as _paper_rows
 from .outputs import prepare_output_dir
 from .wiring import open_backend
@@ -69,8 +70,8 @@ def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = 
         result = asyncio.run(_run_with_signals(companion))
         result.grasp.update(be.grasp_truth())
     summary = summarize(result, mission=mission.id, backend=backend, controller=controller,
-                        output_mode=cfg.control.output_mode, seed=seed, wall_time_s=time.monotonic() - wall0,
-                        log_path=log_path, truth=truth_summary)
+                        output_mode=cfg.control.output_mode, joint_mode=cfg.joints.mode, seed=seed,
+                        wall_time_s=time.monotonic() - wall0, log_path=log_path, truth=truth_summary)
     (out_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
     report_from_log(log_path, out_dir)
     return summary
@@ -87,11 +88,12 @@ async def _run_with_signals(companion: Companion) -> RunResult:
             loop.remove_signal_handler(sig)
 
 
-def summarize(result: RunResult, *, mission: str, backend: str, controller: str, output_mode: str, seed: int,
-              wall_time_s: float, log_path: Path, truth: dict | None = None) -> dict:
+def summarize(result: RunResult, *, mission: str, backend: str, controller: str, output_mode: str, joint_mode: str,
+              seed: int, wall_time_s: float, log_path: Path, truth: dict | None = None) -> dict:
     grasp = dict(result.grasp)
     return {
-        "mission": mission, "backend": backend, "controller": controller, "output_mode": output_mode, "seed": seed,
+        "mission": mission, "backend": backend, "controller": controller, "output_mode": output_mode,
+        "joint_mode": joint_mode, "seed": seed,
         "sim_time_s": result.sim_time_s, "wall_time_s": wall_time_s, "outcome": result.outcome,
         "rms": {key: result.rms.get(key, math.nan) for key in DOF_KEYS},
         "grasp": {"triggered": grasp["triggered"], "t_s": grasp["t_s"], "offset_mm": grasp["offset_mm"],
@@ -114,7 +116,8 @@ def _progress_printer(stream=None) -> Callable[[dict], None]:
 
 def _print_summary(summary: dict) -> None:
     rms = summary["rms"]
-    print(comparison_table({summary["controller"]: rms}, paper_rows=_paper_rows(summary["mission"])), end="")
+    print(comparison_table({summary["controller"]: rms}, paper_rows=_paper_rows(summary["mission"]),
+                           closers={summary["controller"]: closed_by_of(summary)}), end="")
     g = summary["grasp"]
     grasp = f"grasp at {g['t_s']:.2f} s" if g["triggered"] else "no grasp"
     if g["released_t_s"] is not None:

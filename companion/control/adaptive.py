@@ -18,8 +18,8 @@ over the actual interval since the previous call, with the forcing ‖s‖‖ξ�
 held (exact exponential for the leakage, so any interval is stable); the first call after
 ``reset()`` integrates nothing. Every array may carry a leading batch shape.
 
-Two departures are necessary on a quadrotor; both are explicit, configurable and tested
----------------------------------------------------------------------------------------------
+Departures from the printed law: each explicit, switchable and tested
+---------------------------------------------------------------------
 
 1. **Weight feed-forward** (``AdaptiveGains.weight_feedforward``, ASM). The desired world force
    is ``F = τp + m̂ g e3`` with the nominal mass ``ControlConfig.nominal_mass_kg``. Without it
@@ -41,23 +41,74 @@ Two departures are necessary on a quadrotor; both are explicit, configurable and
    causal filter is the only consistent order. The first step starts the filter at the measured
    attitude (bumpless). Without the mapping a horizontal τp is simply not realisable (test).
 
-3. **Gains per unit of inertia** (``AdaptiveGains.gain_units = "inertia"``, the default; ASM).
-   The paper does not state the units of Λ and of ρ, and read as N and N·m the printed values
-   cannot be what flew: Λα = 3 N·m·s/rad on link 2 (J ≈ 0.0053 kg·m²) is beyond the sampled-data
-   limit 2J/dt at any loop slower than ≈ 500 Hz (the arm diverges at 200 Hz), and Λx = 2 N·s/m on
-   2.9 kg gives a position loop near 0.8 rad/s whose lag alone exceeds the paper's 0.07 m RMS in
-   x. So τ = D (−Λ s − ρ s/√(‖s‖² + δ)) with D the diagonal of the nominal inertia M̂ at hover
-   with the arm at (0°, 90°) (:func:`nominal_inertia_scale`): Λ and ρ then act as rates (1/s) on
-   every DOF, whatever its inertia. The adaptation (eq. 10) is untouched; only constant nominal
-   figures enter, the same knowledge as the weight feed-forward's m̂. ``"physical"`` applies the
-   printed law in N and N·m (the tests fly both). The ASMC's K s and switching term are scaled by
-   the same D (the tuning rule below).
+3. **Gains per unit of inertia on x, y, z and the joints, as printed on φ, θ, ψ**
+   (``AdaptiveGains.gain_units = "inertia"``, the default, and ``attitude_gain_units``; ASM, the
+   bounds DER). τ = D (−Λ s − ρ s/√(‖s‖² + δ)) with one scale D_j per DOF (:func:`gain_scale`).
+   The paper does not state the units of Λ and ρ; read in one unit on every DOF they cannot be
+   what flew. Each reading makes DOF j a loop of rate Λ_j D_j / M̂_jj (the diagonal of the nominal
+   M̂ at hover, arm at (0°, 90°)), and that rate must lie below the actuator's bandwidth and the
+   sampled-data limit 2/dt (400 s⁻¹ at 200 Hz), and, for the inner loop φ, θ of the
+   under-actuated cascade (departure 2), well above the position loop it serves (≥ 5×,
+   reference §4.3). On this vehicle (DER)::
+
+       DOF        M̂_jj (kg, kg·m²)   per unit of inertia (D = M̂_jj)   as printed (D = 1)
+       x, y, z    2.89               Λ = 2, 2, 3.5 s⁻¹                 0.7, 0.7, 1.2 s⁻¹
+       φ, θ       0.065, 0.070       1.5 s⁻¹: slower than x, y         23, 21 s⁻¹ (rotors: 1/τ = 25 s⁻¹)
+       ψ          0.085              1.2 s⁻¹                           14 s⁻¹
+       α1, α2     0.013, 0.0053      3 s⁻¹                             228, 564 s⁻¹: α2 beyond 2/dt
+
+   So the joints are per unit of inertia (as printed, link 2 diverges at 200 Hz; per unit of
+   inertia in current mode it sags under its weight, tests/integration/test_closed_loop.py: the
+   shipped joints run in the servos' position mode); x, y, z too, where both readings are
+   admissible, since the printed Λx = 2 N·s/m on 2.9 kg is a position loop near 0.8 rad/s whose
+   lag alone exceeds the paper's 0.07 m RMS in x; and φ, θ, ψ as printed, in N·m·s/rad, the only
+   reading that makes the attitude the inner loop — the size of PX4's own pitch-rate gain on this
+   airframe (MC_PITCHRATE_P 0.15 × 13 N·m = 1.95 N·m·s/rad). Per unit of inertia the attitude
+   rows are a 1.3 rad/s loop of stiffness Φ Λ D ≈ 0.1 N·m/rad against the folded arm's 0.33 N·m:
+   in torque mode pick-and-place fails in take-off, with or without the departures 5 and 6
+   below (measured: tilt 46.8° at 3.0 s on the nominal plant; on the truth vehicle of seed 0 the
+   1 m position-error limit at 3.8 s, the ASMC tilting past 45.8° at 2.5 s). In attitude mode
+   only ψ's row changes, and only in ``tau`` (the autopilot closes φ, θ, ψ). The adaptation
+   (eq. 10) is untouched; only constant nominal figures enter, the same knowledge as the weight
+   feed-forward's m̂. ``attitude_gain_units = "inertia"`` gives the attitude rows D = M̂_jj as
+   well (the previous rule).
+
+Departure 4 is the hover thrust estimated in flight (companion/control/hover_thrust.py).
+
+Departures 5 and 6 act only in torque mode, on the attitude rows the law closes there and the
+autopilot closes in attitude mode. Without integral action the law carries a moment on those
+rows only through a standing sliding error, s_θ = moment/Λθ, and the thrust axis then sits off
+the one the position rows asked for: as printed (departure 3) the folded arm's 0.33 N·m stands
+for a 12° pitch error, and the truth vehicle's unmodelled centre-of-mass offset adds its own.
+
+5. **Moment feed-forward** (``AdaptiveGains.moment_feedforward``, ASM): τq += ĝq(χ), the
+   nominal gravity moment (companion/model.py, no payload) — departure 1 carried to the
+   rotational rows, the same knowledge as m̂ (the vehicle as built). It carries the arm's moment
+   as the arm moves (0.33 N·m folded, 0.73 N·m at the pre-grasp pose) with no lag. Measured
+   without it (departures 3 and 6 on): the x error reaches −0.16 m during the pre-grasp swing,
+   the band triggers late (13.0–13.8 s against 11.6 s) and the grasp is missed on every seed
+   tried (8); on two of them the loop then diverges (tumble). The ASMC's Variant A holds ĝ already.
+6. **Attitude integrator** (``AdaptiveGains.attitude_integrator``, ASM; gains SRC): τq +=
+   −K_I ∫ s dt on φ, θ, ψ, K_I and its clamp PX4's MC_*RATE_I and MC_*_INT_LIM through the
+   actuator-control normalisation (2.6, 2.6, 0.12 N·m/rad; ±3.9, ±3.9, ±0.36 N·m): the
+   integrator the autopilot's rate loop puts on these rows in attitude mode, nothing re-tuned.
+   It takes the moments no nominal model holds: the held object's (≈ 0.56 N·m at the carry
+   pose) and the truth vehicle's offsets. Measured without it (departures 3 and 5 on): no grasp,
+   the position standing 0.4 m off in x (RMS) and 0.2 m in y; on the nominal plant, grasped but
+   then held 0.85 m behind the reference and dropped at x = −0.35 m instead of over the tray.
+
+With all of them, pick-and-place in torque mode completes with the object held and released
+over the tray (seeds 0–3; attitude RMS against the law's own roll/pitch reference 0.1°, 1.7–2.1°,
+0.1°; tests/integration/test_torque_mode.py). ``gain_units = "physical"`` is the printed law:
+D = 1 and departures 5 and 6 off (tests/integration/test_closed_loop.py flies it); in torque
+mode it stands off until the position-error failsafe lands it. The ASMC's K s and switching term
+are scaled by the same D and get the same departures 5 and 6 (the tuning rule below).
 
 Output modes (``ControlConfig.output_mode``)
 --------------------------------------------
 
 * ``"torque"``: all 8 DOFs through the law (norms over the whole s ∈ R⁸ and ξ ∈ R¹⁶); the
-  body torques are τ_body = W⁻ᵀ τq, the joints take τα.
+  body torques are τ_body = W⁻ᵀ τq (departures 5 and 6 included), the joints take τα.
 * ``"attitude"``: the law runs on position, yaw and arm (6 DOFs: the norms are over those);
   the output is (φd, θd, ψd) and u1 for the autopilot's attitude loop. Yaw errors enter s and
   ξ (and so raise ρ for every axis), but the yaw sent is ψd itself, since the autopilot closes
@@ -69,7 +120,8 @@ Anti-windup (the rule, for every adaptive gain in this package)
 While the previous step's command saturated — its exact rotor allocation outside [0, f_max]
 (torque mode), normalised thrust above 1 (attitude mode), the tilt limit, or a joint beyond its
 current limit — the forcing ‖s‖‖ξ‖^i is withheld: dK̂i/dt = −νi K̂i, so the estimates never grow
-while the actuators cannot act on them. At all times K̂i ≤ ``AdaptiveGains.k_hat_max``.
+while the actuators cannot act on them. At all times K̂i ≤ ``AdaptiveGains.k_hat_max``. The
+attitude integral of departure 6 holds likewise, as PX4's rate integrator does.
 
 What the printed gains do on this vehicle in physical units (tests/integration/test_closed_loop.py)
 ----------------------------------------------------------------------------------------------------
@@ -87,10 +139,13 @@ Tuning rule (the same rule for the ASMC baseline in asmc.py and for every compar
 -------------------------------------------------------------------------------------
 
 (1) Gains the controllers share are identical and are the paper's experimental values: Φ; Λ
-(the ASMC's K); the smoothing width δ (the ASMC's boundary layer ε = √δ, which gives sat(s/ε)
-the same slope at s = 0 as s/√(s²+δ)); initial adaptive gains 0.1. (2) Gains only one controller
+(the ASMC's K), read in the same units per DOF (departure 3's D); the smoothing width δ (the
+ASMC's boundary layer ε = √δ, which gives sat(s/ε) the same slope at s = 0 as s/√(s²+δ));
+initial adaptive gains 0.1. (2) Gains only one controller
 has keep the value of its own source: ν from the paper; the ASMC's per-axis γ, σ from the range
-recommended for the reconstruction. (3) Nothing is re-tuned after seeing a comparison.
+recommended for the reconstruction. (3) Nothing is re-tuned after seeing a comparison. (4) What
+carries the attitude rows' moments in torque mode (departures 5, 6) is the same for both: the
+nominal gravity (the ASMC's own ĝ, or the feed-forward) and the autopilot's rate integrator.
 """
 
 from __future__ import annotations
@@ -102,7 +157,7 @@ import numpy as np
 from ..config import AdaptiveGains, VehicleConfig
 from ..errors import InputRejected
 from ..frames import GRAVITY_M_S2, body_z_axis_from_euler, euler_torque_to_body_torque
-from .allocation import ActuatorLimits, ControlOutput, attitude_from_force, broadcast_copy, limit_tilt
+from .allocation import ActuatorLimits, ControlOutput, attitude_from_force, broadcast_copy, limit_tilt, rotor_geometry
 
 _POWERS = np.arange(3.0)  # ‖ξ‖^i, i = 0, 1, 2
 TORQUE_DOFS = np.arange(8)
@@ -111,17 +166,23 @@ ATTITUDE_MODE_DOFS = np.array([0, 1, 2, 5, 6, 7])  # x, y, z, ψ, α1, α2: the 
 
 # The configuration D is taken at: hover, level, the arm in the swoop posture (mid-range) [ASM].
 _SCALE_POSE_ALPHA_RAD = (0.0, np.pi / 2)
+BASE_ATTITUDE_DOFS = slice(3, 6)  # φ, θ, ψ: the rows the rotors' torques act on
 
 
-def nominal_inertia_scale(cfg: VehicleConfig) -> np.ndarray:
-    """D of departure 3: diag of the nominal M̂ (no payload) at hover, arm at (0°, 90°); ones for
-    ``gain_units = "physical"``."""
-    if cfg.control.adaptive.gain_units == "physical":
+def gain_scale(cfg: VehicleConfig) -> np.ndarray:
+    """D of departure 3, per DOF: the diagonal of the nominal M̂ (no payload) at hover with the arm
+    at (0°, 90°) on x, y, z and the joints; 1 on φ, θ, ψ unless ``attitude_gain_units`` is
+    ``"inertia"``; ones everywhere for ``gain_units = "physical"`` (the printed law)."""
+    gains = cfg.control.adaptive
+    if gains.gain_units == "physical":
         return np.ones(8)
     from ..model import ModelParams, UamModel
 
     chi = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, *_SCALE_POSE_ALPHA_RAD])
-    return np.diagonal(UamModel(ModelParams.from_vehicle(cfg, with_payload=False)).mass_matrix(chi)).copy()
+    scale = np.diagonal(UamModel(ModelParams.from_vehicle(cfg, with_payload=False)).mass_matrix(chi)).copy()
+    if gains.attitude_gain_units == "physical":
+        scale[BASE_ATTITUDE_DOFS] = 1.0
+    return scale
 
 
 class LeakyGain:
@@ -199,9 +260,41 @@ class AttitudeReferenceFilter:
         self.rate = (self.rate - wn * b * dt_s) * decay
 
 
+class AttitudeLoad:
+    """Departures 5 and 6 on φ, θ, ψ (torque mode): the nominal gravity moment ĝq(χ) of the vehicle
+    as built, and the autopilot's rate integrator −K_I ∫ s dt, K_I and its clamp PX4's MC_*RATE_I
+    and MC_*_INT_LIM through the actuator-control normalisation (allocation.py). The integral
+    advances over the elapsed interval with the previous step's s held, and holds while that step
+    saturated (the anti-windup rule)."""
+
+    def __init__(self, cfg: VehicleConfig, batch_shape: tuple[int, ...], feedforward: bool, integrator: bool):
+        from ..model import ModelParams, UamModel
+        from .pid import MC_RATE_I, MC_RATE_INT_LIM  # pid.py builds on this module: imported when used
+
+        self._model = UamModel(ModelParams.from_vehicle(cfg, with_payload=False)) if feedforward else None
+        full_scale_nm = rotor_geometry(cfg.rotors).torque_full_scale_nm
+        self._gain = MC_RATE_I * full_scale_nm if integrator else np.zeros(3)
+        self._limit_nm = MC_RATE_INT_LIM * full_scale_nm
+        self._shape = tuple(batch_shape) + (3,)
+        self.reset()
+
+    def reset(self) -> None:
+        self.integral_nm = np.zeros(self._shape)
+        self._forcing = np.zeros(self._shape)
+
+    def torque(self, dt_s: float, chi: np.ndarray, s_attitude: np.ndarray, frozen: np.ndarray) -> np.ndarray:
+        """The Euler torques (..., 3) to add to the law's τq this step."""
+        forcing = self._forcing * ~frozen[..., None]
+        self.integral_nm = np.clip(self.integral_nm - forcing * dt_s, -self._limit_nm, self._limit_nm)
+        self._forcing = self._gain * s_attitude
+        if self._model is None:
+            return self.integral_nm
+        return self.integral_nm + self._model.gravity(chi)[..., BASE_ATTITUDE_DOFS]
+
+
 class SlidingLawController(abc.ABC):
     """What the paper's law and the ASMC share: the sliding variable s = ė + Φe on the chosen
-    DOFs, the two departures (module docstring), allocation-side saturation and the output.
+    DOFs, the departures (module docstring), allocation-side saturation and the output.
 
     A subclass provides ``_law(dt_s, e, de, s, chi, dchi, ref, dref, ddref)`` returning the
     generalised force τ (..., 8) (zero on DOFs the law does not run on) and its diagnostics,
@@ -221,7 +314,12 @@ class SlidingLawController(abc.ABC):
         self.active[self.dofs] = 1.0
         self._phi = np.array(ctl.adaptive.phi)
         self._lam = np.array(ctl.adaptive.lam)
-        self._scale = nominal_inertia_scale(cfg)
+        self._scale = gain_scale(cfg)
+        beyond_printed = self.torque_mode and ctl.adaptive.gain_units != "physical"
+        moment_feedforward = beyond_printed and not self.has_gravity_model and ctl.adaptive.moment_feedforward
+        integrator = beyond_printed and ctl.adaptive.attitude_integrator
+        self._attitude_load = (AttitudeLoad(cfg, self.batch_shape, moment_feedforward, integrator)
+                               if moment_feedforward or integrator else None)
         self._map_attitude = ctl.adaptive.attitude_from_force
         feedforward = ctl.adaptive.weight_feedforward and not self.has_gravity_model
         self._weight_n = np.array([0.0, 0.0, ctl.nominal_mass_kg * GRAVITY_M_S2 if feedforward else 0.0])
@@ -234,6 +332,8 @@ class SlidingLawController(abc.ABC):
         self._timer.reset()
         self._saturated = np.zeros(self.batch_shape, dtype=bool)
         self._ref_filter.reset()
+        if self._attitude_load is not None:
+            self._attitude_load.reset()
         self._reset_adaptation()
 
     @abc.abstractmethod
@@ -263,6 +363,10 @@ class SlidingLawController(abc.ABC):
         de = dchi - dref
         s = de + self._phi * e
         tau, diagnostics = self._law(dt, e, de, s, chi, dchi, ref, dref, ddref)
+        if self._attitude_load is not None:
+            load = self._attitude_load
+            tau[..., BASE_ATTITUDE_DOFS] += load.torque(dt, chi, s[..., BASE_ATTITUDE_DOFS], self._saturated)
+            diagnostics["attitude_integral_nm"] = load.integral_nm
 
         force, tilt_limited = limit_tilt(tau[..., 0:3] + self._weight_n, self._limits.max_tilt_rad)
         rpy = chi[..., 3:6]

@@ -37,11 +37,16 @@ all (the autopilot does), so there they are taken as measured (q̇r = χ̇ on th
 acceleration), and the model terms are the x, y, z, ψ, α1, α2 rows.
 
 Tuning rule (the same rule as for the paper's law in adaptive.py): (1) shared gains are the
-paper's — Φ, K = Λ (scaled by the same nominal inertia D as the paper's law, departure 3 of
-adaptive.py, and the switching term with it), ε = √δ (sat(s/ε) then has the slope of s/√(s²+δ) at s = 0), k̂(0) = 0.1;
-(2) gains only this controller has keep the reconstruction's recommended values (γ = 2, σ = 0.5
-per axis, within the recommended γ 1–5, σ 0.1–1; ASM); (3) nothing is re-tuned after seeing a
-comparison.
+paper's — Φ, K = Λ (scaled per DOF by the same D as the paper's law, departure 3 of adaptive.py:
+per unit of nominal inertia on x, y, z and the joints, as printed on φ, θ, ψ; the switching term
+with it), ε = √δ (sat(s/ε) then has the slope of s/√(s²+δ) at s = 0), k̂(0) = 0.1; (2) gains
+only this controller has keep the reconstruction's recommended values (γ = 2, σ = 0.5 per axis,
+within the recommended γ 1–5, σ 0.1–1; ASM); (3) nothing is re-tuned after seeing a comparison;
+(4) in torque mode the attitude rows get the same departures 5 and 6 as the paper's law: the
+autopilot's rate integrator, and (Variant B only, Variant A's ĝ holds it already) the nominal
+gravity moment. Measured in torque mode (pick-and-place, seed 0): with the attitude rows per
+unit of inertia the ASMC too tips over in take-off (tilt past 45.8° at 2.5 s); as printed but
+without the integrator it misses the grasp; with both it completes with the object held.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
 """The paper's adaptive law: eqs. (7)–(10) as printed, exact K̂ integration over the actual
-intervals, batch use, both output modes, the two departures and the anti-windup rule."""
+intervals, batch use, both output modes, the departures and the anti-windup rule."""
+
 
 import numpy as np
 import pytest
@@ -7,9 +8,12 @@ import pytest
 from companion import frames
 from companion.config import load_vehicle, with_changes
 from companion.control import make_controller
-from companion.control.adaptive import ATTITUDE_MODE_DOFS, AttitudeReferenceFilter
+from companion.control.adaptive import ATTITUDE_MODE_DOFS, AttitudeReferenceFilter, gain_scale
+from companion.control.allocation import rotor_geometry
+from companion.control.pid import MC_RATE_I, MC_RATE_INT_LIM
 from companion.frames import body_z_axis_from_euler, euler_torque_to_body_torque
 from companion.errors import InputRejected
+from companion.model import ModelParams, UamModel
 
 _SHIPPED = load_vehicle()
 # These tests pin the law as printed (N and N·m, departure 3 off) with the law's joint torques sent
@@ -215,16 +219,116 @@ def test_anti_windup_no_growth_while_saturated():
     np.testing.assert_array_equal(capped.k_hat, 1.0)
 
 
-def test_gains_per_unit_inertia_scale_the_printed_law_by_the_nominal_inertia():
-    """Departure 3: τ = D·(printed law), D = diag M̂ at hover with the arm at (0°, 90°)."""
-    from companion.control.adaptive import nominal_inertia_scale
+def per_axis(output_mode="torque", **fields):
+    """CFG with the gains per unit of inertia (departure 3) and the given AdaptiveGains fields."""
+    gains = with_changes(CFG.control.adaptive, gain_units="inertia", **fields)
+    return with_changes(CFG, control=with_changes(CFG.control, output_mode=output_mode, adaptive=gains))
 
-    scaled_cfg = with_changes(CFG, control=with_changes(CFG.control, output_mode="torque",
-                                                        adaptive=with_changes(CFG.control.adaptive, gain_units="inertia")))
-    d = nominal_inertia_scale(scaled_cfg)
-    assert d[:3] == pytest.approx([CFG.control.nominal_mass_kg] * 3, rel=1e-9)
-    assert np.all(d[3:] > 0) and np.all(d[3:] < 0.2)
-    printed = make_controller("adaptive", cfg_with("torque")).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
-    scaled = make_controller("adaptive", scaled_cfg).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
-    np.testing.assert_allclose(scaled.tau, d * printed.tau, rtol=1e-12)
-    np.testing.assert_array_equal(nominal_inertia_scale(cfg_with("torque")), np.ones(8))
+
+NOMINAL = UamModel(ModelParams.from_vehicle(CFG, with_payload=False))
+M_HAT = np.diagonal(NOMINAL.mass_matrix(np.array([0, 0, 1.0, 0, 0, 0, 0, np.pi / 2])))
+PRINTED_ROWS = {"moment_feedforward": False, "attitude_integrator": False}  # departures 5, 6 off
+
+
+def test_departure_3_gains_per_unit_inertia_on_position_and_joints_as_printed_on_attitude():
+    """τ = D·(printed law), D = diag M̂ at hover with the arm at (0°, 90°) on x, y, z, α1, α2 and 1
+    on φ, θ, ψ; ``attitude_gain_units = "inertia"`` is the previous rule, D = diag M̂ throughout."""
+    d = gain_scale(per_axis())
+    np.testing.assert_allclose(d[:3], CFG.control.nominal_mass_kg, rtol=1e-9)
+    np.testing.assert_array_equal(d[3:6], 1.0)
+    np.testing.assert_allclose(d[6:], M_HAT[6:], rtol=1e-12)
+    np.testing.assert_allclose(gain_scale(per_axis(attitude_gain_units="inertia")), M_HAT, rtol=1e-12)
+    np.testing.assert_array_equal(gain_scale(cfg_with("torque")), np.ones(8))  # "physical": the printed law
+    for cfg in (per_axis(**PRINTED_ROWS), per_axis(attitude_gain_units="inertia", **PRINTED_ROWS)):
+        printed = make_controller("adaptive", cfg_with("torque")).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
+        scaled = make_controller("adaptive", cfg).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
+        np.testing.assert_allclose(scaled.tau, gain_scale(cfg) * printed.tau, rtol=1e-12)
+
+
+def test_departure_3_why_per_unit_of_inertia_the_attitude_rows_cannot_hold_the_folded_arm():
+    """The pitch torque per radian of a small held pitch error (no rates): Φθ (Λθ + K̂0/√δ) D. Per
+    unit of inertia it is ≈ 0.14 N·m/rad, so the folded arm's 0.33 N·m would need ≈ 2.4 rad of
+    error; as printed ≈ 2.0 N·m/rad, 0.17 rad. And the printed reading is the one that puts the
+    attitude loop (Λθ/J ≈ 21 s⁻¹) above 5× the position loop and below the rotors' 1/τ = 25 s⁻¹."""
+    folded = np.array([0, 0, 1.0, 0, 0, 0, 0, np.radians(110.0)])
+    arm_moment_nm = NOMINAL.gravity(folded)[4]
+    assert arm_moment_nm == pytest.approx(0.33, abs=0.01)
+    pitched = folded + [0, 0, 0, 0, 0.01, 0, 0, 0]
+
+    def stiffness(cfg):
+        ctl = make_controller("adaptive", cfg)
+        ctl.update(0.0, folded, Z8, folded, Z8, Z8)  # the first step starts the roll/pitch reference here
+        return -ctl.update(0.005, pitched, Z8, folded, Z8, Z8).tau[4] / 0.01
+
+    per_inertia, printed = stiffness(per_axis(attitude_gain_units="inertia", **PRINTED_ROWS)), stiffness(per_axis(**PRINTED_ROWS))
+    slope = PHI[4] * (LAM[4] + 0.1 / np.sqrt(CFG.control.adaptive.delta))  # K̂0(0) = 0.1
+    assert per_inertia == pytest.approx(slope * M_HAT[4], rel=0.02) and arm_moment_nm / per_inertia > 2.0
+    assert printed == pytest.approx(slope, rel=0.02) and arm_moment_nm / printed < 0.2
+    assert 5 * LAM[0] < LAM[4] / M_HAT[4] < 1.0 / CFG.rotors.time_constant_s
+
+
+def test_departure_5_feeds_the_nominal_gravity_moment_forward_on_the_attitude_rows_in_torque_mode():
+    no_load = make_controller("adaptive", per_axis(**PRINTED_ROWS)).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
+    fed = make_controller("adaptive", per_axis(attitude_integrator=False)).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
+    expected = no_load.tau.copy()
+    expected[3:6] += NOMINAL.gravity(CHI)[3:6]  # the vehicle as built: no payload
+    np.testing.assert_allclose(fed.tau, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fed.torque_body_flu_nm, euler_torque_to_body_torque(CHI[3:6], fed.tau[3:6]), rtol=1e-12)
+    # attitude mode: the autopilot closes those rows, nothing is added
+    in_attitude = make_controller("adaptive", per_axis("attitude")).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
+    np.testing.assert_array_equal(in_attitude.tau[3:5], 0.0)
+
+
+def test_departure_6_integrates_the_attitude_sliding_error_with_the_autopilots_rate_integrator():
+    """−K_I ∫ s dt on φ, θ, ψ, K_I = PX4's MC_*RATE_I through the torque normalisation, the previous
+    step's s held over each interval; clamped at PX4's MC_*_INT_LIM; held while saturated."""
+    cfg = per_axis(moment_feedforward=False)
+    k_i = MC_RATE_I * rotor_geometry(CFG.rotors).torque_full_scale_nm
+    np.testing.assert_allclose(k_i, [2.6, 2.6, 0.12], rtol=0.01)
+    ctl, printed = make_controller("adaptive", cfg), make_controller("adaptive", per_axis(**PRINTED_ROWS))
+    level = CHI.copy()
+    level[3:5] = 0.0
+    chi_d = level.copy()
+    chi_d[5] = level[5] - 0.05  # a held yaw error: ψ is not re-referenced by the mapping
+    times = np.cumsum(np.r_[0.0, np.random.default_rng(4).uniform(0.002, 0.008, 60)])
+    for t in times:
+        out, ref = ctl.update(t, level, Z8, chi_d, Z8, Z8), printed.update(t, level, Z8, chi_d, Z8, Z8)
+        assert not out.diagnostics["saturated"]
+    s_yaw = PHI[5] * 0.05
+    integral = out.diagnostics["attitude_integral_nm"]
+    assert integral[2] == pytest.approx(-k_i[2] * s_yaw * times[-1], rel=1e-9)
+    np.testing.assert_allclose(out.tau[5] - ref.tau[5], integral[2], rtol=1e-12)
+    # the clamp, and a reset clears the integral
+    for t in times[-1] + 0.03 * np.arange(1, 3000):  # 90 s: K_I s t passes the clamp
+        out = ctl.update(t, level, Z8, chi_d, Z8, Z8)
+    limit = MC_RATE_INT_LIM * rotor_geometry(CFG.rotors).torque_full_scale_nm
+    assert out.diagnostics["attitude_integral_nm"][2] == pytest.approx(-limit[2])
+    ctl.reset()
+    np.testing.assert_array_equal(ctl.update(0.0, level, Z8, chi_d, Z8, Z8).diagnostics["attitude_integral_nm"], 0.0)
+    # saturated (the rotors cannot give what is asked): the integral holds
+    tight = make_controller("adaptive", with_changes(cfg, rotors=with_changes(CFG.rotors, thrust_max_n=7.0)))
+    for k in range(20):
+        out = tight.update(0.005 * k, level, Z8, chi_d, Z8, Z8)
+        assert out.diagnostics["saturated"]
+    np.testing.assert_array_equal(out.diagnostics["attitude_integral_nm"], 0.0)
+
+
+def test_departures_5_and_6_are_off_for_the_printed_law_and_in_attitude_mode():
+    for cfg in (cfg_with("torque"), per_axis("attitude")):
+        out = make_controller("adaptive", cfg).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
+        assert "attitude_integral_nm" not in out.diagnostics
+
+
+def test_a_batch_in_torque_mode_with_every_departure_steps_like_independent_controllers():
+    cfg = per_axis()
+    rng = np.random.default_rng(6)
+    chi = CHI + rng.normal(0, 0.1, (3, 8))
+    batch = make_controller("adaptive", cfg, batch_shape=(3,))
+    singles = [make_controller("adaptive", cfg) for _ in range(3)]
+    for k in range(10):
+        out = batch.update(0.005 * k, chi + 0.01 * k, DCHI, CHI_D, DCHI_D, Z8)
+        for i, single in enumerate(singles):
+            ref = single.update(0.005 * k, chi[i] + 0.01 * k, DCHI, CHI_D, DCHI_D, Z8)
+            np.testing.assert_allclose(out.tau[i], ref.tau, rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(out.diagnostics["attitude_integral_nm"][i], ref.diagnostics["attitude_integral_nm"],
+                                       rtol=1e-12, atol=1e-15)

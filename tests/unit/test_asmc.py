@@ -2,12 +2,14 @@
 the reference with an exact model, the nominal model that leaves the payload out, per-axis
 adaptation, and the shared tuning rule."""
 
+
 import numpy as np
 import pytest
 
 from companion import frames
 from companion.config import load_vehicle, with_changes
 from companion.control import make_controller
+from companion.control.adaptive import gain_scale
 from companion.model import ModelParams, UamModel
 
 _SHIPPED = load_vehicle()
@@ -133,3 +135,36 @@ def test_tuning_rule_shared_gains_are_the_papers():
     ref, dref, _ = _first_step_reference()
     s = (DCHI - dref) + PHI * (CHI - ref)
     np.testing.assert_allclose(stiff.tau - base.tau, -LAM * s, rtol=1e-9, atol=1e-12)
+
+
+def per_axis(variant="model", **fields):
+    """Torque mode, the gains per unit of inertia (departure 3 of adaptive.py) and the given AdaptiveGains fields."""
+    gains = with_changes(CFG.control.adaptive, gain_units="inertia", **fields)
+    ctl = with_changes(CFG.control, output_mode="torque", adaptive=gains, asmc=with_changes(CFG.control.asmc, variant=variant))
+    return with_changes(CFG, control=ctl)
+
+
+def test_the_gain_rule_per_axis_scales_the_asmcs_k_as_the_papers_lambda():
+    """Departure 3 of adaptive.py, the same D for both laws: Λ doubled changes τ by −D Λ s."""
+    cfg = per_axis()
+    base = make_controller("asmc", cfg).update(0.0, CHI, DCHI, CHI_D, DCHI_D, DDCHI_D)
+    stiff = make_controller("asmc", per_axis(lam=tuple(2 * LAM))).update(0.0, CHI, DCHI, CHI_D, DCHI_D, DDCHI_D)
+    ref, dref, _ = _first_step_reference()
+    s = (DCHI - dref) + PHI * (CHI - ref)
+    d = gain_scale(cfg)
+    np.testing.assert_array_equal(d[3:6], 1.0)  # the attitude rows as printed
+    np.testing.assert_allclose(stiff.tau - base.tau, -d * LAM * s, rtol=1e-9, atol=1e-12)
+
+
+def test_in_torque_mode_the_attitude_rows_get_the_same_load_departures_as_the_papers_law():
+    """Departure 6 (the rate integrator) for both variants; departure 5 (the nominal gravity moment)
+    for Variant B only: Variant A's ĝ holds it already."""
+    for variant in ("model", "inertia"):
+        plain = make_controller("asmc", per_axis(variant, moment_feedforward=False, attitude_integrator=False))
+        loaded = make_controller("asmc", per_axis(variant))
+        first = loaded.update(0.0, CHI, DCHI, CHI_D, DCHI_D, DDCHI_D).tau - plain.update(0.0, CHI, DCHI, CHI_D, DCHI_D, DDCHI_D).tau
+        fed = NOMINAL.gravity(CHI)[3:6] if variant == "inertia" else np.zeros(3)
+        np.testing.assert_allclose(first[3:6], fed, atol=1e-12)
+        np.testing.assert_array_equal(first[[0, 1, 2, 6, 7]], 0.0)
+        later = loaded.update(0.005, CHI, DCHI, CHI_D, DCHI_D, DDCHI_D)
+        assert np.all(later.diagnostics["attitude_integral_nm"] != 0.0)

@@ -1,7 +1,6 @@
 """The systemd watchdog is kicked from the control loop's progress: a stalled loop stops the kicks."""
 
 import asyncio
-from pathlib import Path
 from types import SimpleNamespace
 
 from companion.config import load_vehicle

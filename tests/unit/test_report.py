@@ -7,7 +7,7 @@ import struct
 import numpy as np
 import pytest
 
-from companion.errors import LogError
+from companion.errors import ConfigError, LogError
 from companion.flightlog import FlightLog
 from companion.report import (
     DOF_KEYS,
@@ -16,6 +16,7 @@ from companion.report import (
     PAPER_TABLE_I_PRINTED_REDUCTION_PCT,
     PAPER_TABLE_II,
     RunErrors,
+    closed_by,
     comparison_table,
     controller_comparison,
     error_figure,
@@ -91,6 +92,40 @@ def test_comparison_table_prints_rms_and_our_reduction_beside_the_papers():
     assert "% reduction" not in single and "paper case3" in single
 
 
+def test_closed_by_names_the_loop_of_each_column_in_every_mode():
+    law3 = ["law"] * 3
+    assert list(closed_by("attitude", "position").values()) == law3 + ["autopilot"] * 3 + ["servo loop"] * 2
+    assert list(closed_by("torque", "position").values()) == law3 + ["law"] * 3 + ["servo loop"] * 2
+    assert list(closed_by("attitude", "current").values()) == law3 + ["autopilot"] * 3 + ["law"] * 2
+    assert list(closed_by("torque", "current").values()) == ["law"] * 8
+    assert tuple(closed_by("torque", "current")) == DOF_KEYS
+    with pytest.raises(ConfigError, match="^output_mode = 'rate': must be"):
+        closed_by("rate", "position")
+
+
+def test_a_column_another_loop_closed_is_shown_but_gets_no_reduction():
+    attitude = closed_by("attitude", "position")
+    text = comparison_table(PAPER_TABLE_I, paper_reduction=PAPER_TABLE_I_PRINTED_REDUCTION_PCT,
+                            closers={"asmc": attitude, "adaptive": attitude})
+    lines = text.splitlines()
+    assert next(line for line in lines if line.startswith("closed by")).split()[2:] == \
+        ["law", "law", "law", "autopilot", "autopilot", "autopilot", "servo", "loop", "servo", "loop"]
+    ours = next(line for line in lines if line.startswith("% reduction, adaptive vs asmc"))
+    assert ours.split()[-8:] == ["56.25", "28.57", "48.00", "—", "—", "—", "—", "—"]
+    assert "— in % reduction, roll_deg, pitch_deg, yaw_deg: closed by the autopilot under both controllers: " \
+           "not a controller result" in lines
+    assert "— in % reduction, alpha1_deg, alpha2_deg: closed by the servo loop under both controllers: " \
+           "not a controller result" in lines
+    # the paper's printed row stays as printed
+    paper = next(line for line in lines if line.startswith("% reduction, paper (printed)"))
+    assert paper.split()[-8:] == ["56.2", "28.5", "48.0", "45.5", "52.0", "31.6", "49.3", "48.2"]
+    # rows closed by different loops: one "closed by" row each, and that column is not like for like
+    mixed = comparison_table(PAPER_TABLE_I, closers={"asmc": closed_by("torque", "position"), "adaptive": attitude})
+    assert [line.split()[2] for line in mixed.splitlines() if line.startswith("closed by, ")] == ["asmc", "adaptive"]
+    assert "— in % reduction, roll_deg, pitch_deg, yaw_deg: closed by the autopilot for adaptive and the law for " \
+           "asmc: not like for like" in mixed.splitlines()
+
+
 def test_error_figure_is_800_by_600_with_each_grasp_marked(tmp_path):
     t = np.linspace(0.0, 20.0, 401)
     runs = [RunErrors(label=name, t_s=t, error=np.outer(np.sin(t), np.ones(8)) * k, tracked=np.ones_like(t, bool),
@@ -105,11 +140,12 @@ def test_error_figure_is_800_by_600_with_each_grasp_marked(tmp_path):
     assert len(error_figure(runs, "arm").axes) == 2
 
 
-def _write_run(path, controller, x_error_m, grasp_t_s=8.0, rate_hz=100.0, duration_s=20.0, events=()):
+def _write_run(path, controller, x_error_m, grasp_t_s=8.0, rate_hz=100.0, duration_s=20.0, events=(), **modes):
     """A run whose estimate is its reference plus ``x_error_m`` in the tracked window (2 s … 18 s)
     and a large error outside it; steps "takeoff" (0), "goto" (1) and "land" (2); each event is
-    written when its instant comes, as the runtime does."""
-    meta = {"controller": controller, "mission": "pick-and-place", "seed": 0}
+    written when its instant comes, as the runtime does. ``modes``: ``output_mode``,
+    ``joint_mode`` metadata (none by default)."""
+    meta = {"controller": controller, "mission": "pick-and-place", "seed": 0, **modes}
     pending = sorted([(2.0, "takeoff_done"), (grasp_t_s, "grasped"), (18.0, "land_started"), *events])
     with FlightLog(path, metadata=meta) as log:
         for i in range(int(duration_s * rate_hz)):
@@ -150,6 +186,9 @@ def test_report_from_a_log_alone_gives_table_summary_and_figures(tmp_path):
     assert summary["partial"] is False and summary["rows"]["adaptive"]["x_m"] == pytest.approx(0.07)
     run = summary["runs"]["adaptive"]
     assert run["grasp_t_s"] == 8.0 and run["truncated"] is False and run["truncation"] is None and run["caveat"] is None
+    # no output_mode or joint_mode in the metadata: the shipped attitude and position modes
+    assert summary["closed_by"] == {"adaptive": closed_by("attitude", "position")}
+    assert "closed by" in report.table
     assert run["tracked_window_s"] == [2.0, pytest.approx(17.99)]
     assert run["log_span_s"] == [0.0, pytest.approx(19.99)] and run["landing_reached"] is True
     assert [(s["index"], s["name"], s["t_s"]) for s in run["steps_reached"]] == [(0, "takeoff", 0.0), (1, "goto", 2.0), (2, "land", 18.0)]
@@ -160,13 +199,22 @@ def test_report_from_a_log_alone_gives_table_summary_and_figures(tmp_path):
     assert all(_png_size(p) == (800, 600) for p in report.figures)
 
 
-def test_report_of_two_controllers_prints_the_reduction(tmp_path):
-    _write_run(tmp_path / "a.mcap", "asmc", 0.16)
-    _write_run(tmp_path / "b.mcap", "adaptive", 0.07, grasp_t_s=8.5)
+def test_report_of_two_controllers_prints_the_reduction_where_the_law_closed_the_column(tmp_path):
+    _write_run(tmp_path / "a.mcap", "asmc", 0.16, output_mode="torque")
+    _write_run(tmp_path / "b.mcap", "adaptive", 0.07, grasp_t_s=8.5, output_mode="torque")
     report = report_from_logs([tmp_path / "a.mcap", tmp_path / "b.mcap"], tmp_path / "out")
-    line = next(line for line in report.table.splitlines() if line.startswith("% reduction, adaptive vs asmc"))
+    lines = report.table.splitlines()
+    line = next(line for line in lines if line.startswith("% reduction, adaptive vs asmc"))
     assert line.split()[-8] == "56.25"
-    assert report.summary["reduction_pct"]["x_m"] == pytest.approx(56.25)
+    assert line.split()[-5] == "0.00"  # roll: torque mode, the law's; both runs err by 0.5°
+    assert line.split()[-2:] == ["—", "—"]  # the joints: no joint_mode in the metadata, the servos' position loop
+    assert next(line for line in lines if line.startswith("closed by")).split()[2:8] == ["law"] * 6
+    summary = report.summary
+    assert summary["reduction_pct"]["x_m"] == pytest.approx(56.25)
+    assert summary["reduction_pct"]["alpha1_deg"] is None and summary["reduction_pct"]["alpha2_deg"] is None
+    assert set(summary["reduction_withheld"]) == {"alpha1_deg", "alpha2_deg"}
+    assert summary["closed_by"]["adaptive"] == closed_by("torque", "position") == summary["closed_by"]["asmc"]
+    assert json.loads(report.summary_path.read_text())["closed_by"] == summary["closed_by"]
 
 
 def test_a_log_cut_short_is_marked_partial_with_where_it_ends_and_the_steps_it_reaches(tmp_path):
@@ -238,8 +286,10 @@ def test_a_log_without_ticks_is_a_log_error_naming_the_path(tmp_path):
 
 # --- the compare command's rows --------------------------------------------------------------------
 
-def _flight(rms, held=True, outcome="completed"):
-    return {"rms": dict(rms), "outcome": outcome, "grasp": {"triggered": held, "held": held}}
+def _flight(rms, held=True, outcome="completed", output_mode="attitude", **joint_mode):
+    """A flight's summary as runner.fly returns it (``joint_mode`` only when given)."""
+    return {"rms": dict(rms), "outcome": outcome, "output_mode": output_mode, **joint_mode,
+            "grasp": {"triggered": held, "held": held}}
 
 
 def test_swoop_comparison_shows_table_ii_for_its_case_never_table_is_reductions():
@@ -275,9 +325,10 @@ def test_a_flight_that_did_not_hold_the_object_is_flagged_and_gets_no_reduction(
 
 
 def test_flights_that_both_held_compare_and_an_unfinished_one_does_not():
-    flights = {"adaptive": _flight(PAPER_TABLE_I["adaptive"]), "asmc": _flight(PAPER_TABLE_I["asmc"])}
+    flights = {c: _flight(PAPER_TABLE_I[c], output_mode="torque", joint_mode="current") for c in ("adaptive", "asmc")}
     held = controller_comparison("pick-and-place", flights, grasp_expected=True)
     assert held.summary["reduction_pct"] == percent_reduction(PAPER_TABLE_I["asmc"], PAPER_TABLE_I["adaptive"])
+    assert held.summary["reduction_withheld"] == {}  # the law closed every column
     assert "*" not in held.table
     # a mission with nothing to grasp: not holding is no caveat
     assert controller_comparison("hover", {c: _flight(f["rms"], held=False) for c, f in flights.items()},
@@ -286,3 +337,21 @@ def test_flights_that_both_held_compare_and_an_unfinished_one_does_not():
     comparison = controller_comparison("pick-and-place", aborted, grasp_expected=True)
     assert comparison.caveats == {"adaptive": "not a comparison: the flight did not complete (aborted: no grasp within the timeout)"}
     assert comparison.summary["reduction_pct"] == {}
+
+
+def test_compare_in_attitude_mode_withholds_the_columns_the_autopilot_and_servos_closed():
+    flights = {c: _flight(PAPER_TABLE_I[c]) for c in ("adaptive", "asmc")}  # as runner.fly: attitude mode
+    comparison = controller_comparison("pick-and-place", flights, grasp_expected=True)
+    summary = comparison.summary
+    assert summary["closed_by"] == {c: closed_by("attitude", "position") for c in flights}  # no joint_mode: position
+    reduction = summary["reduction_pct"]
+    assert reduction["x_m"] == pytest.approx(56.25) and reduction["z_m"] == pytest.approx(48.0)
+    assert [k for k, v in reduction.items() if v is None] == list(DOF_KEYS[3:])
+    assert summary["reduction_withheld"]["pitch_deg"] == "closed by the autopilot under both controllers: not a controller result"
+    assert summary["reduction_withheld"]["alpha2_deg"] == "closed by the servo loop under both controllers: not a controller result"
+    ours = next(line for line in comparison.table.splitlines() if line.startswith("% reduction, adaptive vs asmc"))
+    assert ours.split()[-5:] == ["—"] * 5
+    # the arm in current mode: the law's, so compared
+    current = {c: _flight(PAPER_TABLE_I[c], joint_mode="current") for c in ("adaptive", "asmc")}
+    assert controller_comparison("pick-and-place", current, grasp_expected=True).summary["reduction_pct"]["alpha1_deg"] == \
+        pytest.approx(49.36, abs=0.01)
