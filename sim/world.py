@@ -17,16 +17,21 @@ commander sources, as condensed in reference/mavlink-px4.md and reliability-targ
 * HOLD keeps the position at entry, LAND descends at ``MPC_LAND_SPEED`` and disarms
   ``COM_DISARM_LAND`` s after touchdown; disarm in the air is refused unless forced (kill).
 
-The autopilot's attitude and rate loops run every ``AUTOPILOT_DIVIDER`` physics steps (250 Hz at
-the default 1 kHz physics) [ASM: PX4's attitude loop rate on common boards; it keeps the
-simulation fast]; the autopilot's own estimate is the true state (EKF2 fusing the forwarded
-mocap is modelled as exact [ASM]).
+The autopilot (``sim/autopilot.py``, PX4's control written from PX4) runs every
+``AUTOPILOT_DIVIDER`` physics steps (250 Hz at the default 1 kHz physics) [ASM: PX4's attitude loop
+rate on common boards; it keeps the simulation fast] on its own estimate (``sim/px4_estimator.py``,
+EKF2's role), which is fed every IMU sample and the vision poses the companion forwards — never the
+plant's state. Its motor outputs (0..1) go to the plant, which turns them into thrust with the true
+rotors. Setpoints and vision poses reach it ``MAVLINK_DELAY_S`` after they are sent; the commander
+dates a setpoint's freshness and a pose's measurement by that arrival. The plant's ``on_ground``
+stands in for PX4's land detector (in air, touchdown).
 """
 
 from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,8 +51,9 @@ from companion.types import (
     VehicleTelemetry,
 )
 
-from .autopilot import Px4LikeAutopilot
+from .autopilot import Px4StandIn
 from .plant import Plant, Scene
+from .px4_estimator import Px4Estimator
 from .sensors import ImuSensor, JointEncoder, MocapSensor
 from .truth import TruthVehicle, nominal_truth
 
@@ -56,6 +62,10 @@ OFFBOARD_FRESH_S = 0.5  # PX4 accepts OFFBOARD only with a setpoint younger than
 EV_FRESH_S = 0.5  # arming needs an external-vision pose younger than this (EV_MAX_INTERVAL × 2.5)
 IDLE_THRUST_NORM = 0.05  # armed on the ground, motors spinning at idle [ASM]
 BATTERY_V = 16.2  # 4S pack under load [ASM]
+# ASM: a SET_ATTITUDE_TARGET (63 bytes framed) takes 0.7 ms on the 921600-baud TELEM2 UART, an
+# ODOMETRY (244 bytes) 2.6 ms; PX4's MAVLink receive thread reads the UART in chunks and publishes
+# at once, and the consumer picks the topic up on its next cycle: ≈ 3 ms in all
+MAVLINK_DELAY_S = 0.003
 
 
 class CommandResult(enum.IntEnum):
@@ -104,7 +114,8 @@ class _Hold:
 
 
 class Commander:
-    """PX4's arming, mode and failsafe rules over the plant (see the module docstring)."""
+    """PX4's arming, mode and failsafe rules (see the module docstring), and what the companion's
+    messages do on arrival: setpoints to the autopilot, vision poses to its estimator."""
 
     def __init__(self, world: "SimWorld", params: dict[str, float] | None = None):
         self._world = world
@@ -121,14 +132,18 @@ class Commander:
         self.took_off = False
         self.events: list[tuple[float, str]] = []
         self._hold: _Hold | None = None
+        self._inbox: deque[tuple[float, Setpoint | PoseSample]] = deque()  # (arrival time, message)
+        self._estimator_resets = 0  # the estimator's resets the hold target has followed
+        self._position_control_active = False
 
     # --- commands (each returns the MAV_RESULT the real PX4 would) ----------------------------
 
     def arm(self) -> CommandResult:
         w = self._world
+        self._receive_all_sent()
         if self.armed:
             return CommandResult.ACCEPTED
-        if not w.plant.on_ground:
+        if not w.plant.on_ground:  # the plant's ground contact stands in for PX4's land detector
             return CommandResult.DENIED
         if self.params["EKF2_EV_CTRL"] and w.t_s - self.ev_pose_t_s > EV_FRESH_S:
             self._event("arming denied: no external-vision position")
@@ -138,6 +153,7 @@ class Commander:
         return CommandResult.ACCEPTED
 
     def disarm(self, force: bool = False) -> CommandResult:
+        self._receive_all_sent()
         if not self.armed:
             return CommandResult.ACCEPTED
         if not force and not self._world.plant.on_ground:
@@ -150,15 +166,17 @@ class Commander:
         return self.disarm(force=True)
 
     def set_mode(self, mode: FlightMode) -> CommandResult:
+        self._receive_all_sent()
+        return self._switch_mode(mode)
+
+    def _switch_mode(self, mode: FlightMode) -> CommandResult:
         w = self._world
         if mode is FlightMode.OFFBOARD:
             if w.t_s - self.setpoint_t_s > OFFBOARD_FRESH_S:
                 self._event("offboard denied: no setpoint stream")
                 return CommandResult.TEMPORARILY_REJECTED
-        elif mode in (FlightMode.HOLD, FlightMode.POSITION):
-            self._hold = _Hold(w.plant.pos_enu_m.copy(), float(frames.quat_to_euler_zyx(w.plant.q_wxyz)[2]))
-        elif mode is FlightMode.LAND:
-            self._hold = _Hold(w.plant.pos_enu_m.copy(), float(frames.quat_to_euler_zyx(w.plant.q_wxyz)[2]))
+        elif mode in (FlightMode.HOLD, FlightMode.POSITION, FlightMode.LAND):
+            self._hold = _Hold(w.estimator.pos_enu_m, w.estimator.yaw_rad)  # where PX4 believes it is
         elif mode is not FlightMode.OFFBOARD:
             return CommandResult.UNSUPPORTED
         if mode is not self.mode:
@@ -170,20 +188,47 @@ class Commander:
         return self.set_mode(FlightMode.LAND)
 
     def offboard_setpoint(self, setpoint: Setpoint) -> None:
-        self.setpoint, self.setpoint_t_s = setpoint, self._world.t_s
+        """A setpoint sent now: it takes effect ``MAVLINK_DELAY_S`` later (:meth:`receive`)."""
+        self._inbox.append((self._world.t_s + MAVLINK_DELAY_S, setpoint))
 
     def external_pose(self, pose: PoseSample) -> None:
+        """A vision pose sent now: EKF2 gets it ``MAVLINK_DELAY_S`` later (:meth:`receive`); one
+        without tracking or with a non-finite position is dropped, as PX4 drops it."""
         if pose.tracking_valid and np.all(np.isfinite(pose.pos_enu_m)):
-            self.ev_pose_t_s = self._world.t_s
+            self._inbox.append((self._world.t_s + MAVLINK_DELAY_S, pose))
 
     # --- per physics step -------------------------------------------------------------------
 
+    def receive(self, t_s: float) -> None:
+        """Deliver the messages that have arrived by ``t_s``, in the order they were sent."""
+        inbox = self._inbox
+        while inbox and inbox[0][0] <= t_s + 1e-9:
+            self._deliver(*inbox.popleft())
+
+    def _receive_all_sent(self) -> None:
+        """A command travels the link behind what was sent before it: that arrives first, now (the
+        command's own transit is not modelled; it takes effect at once, as its ACK says)."""
+        while self._inbox:
+            self._deliver(self._world.t_s, self._inbox.popleft()[1])
+
+    def _deliver(self, arrival_s: float, message: Setpoint | PoseSample) -> None:
+        if isinstance(message, PoseSample):
+            self.ev_pose_t_s = arrival_s
+            self._world.estimator.vision(message, arrival_s, 1e-3 * self.params["EKF2_EV_DELAY"])
+        else:
+            self.setpoint, self.setpoint_t_s = message, arrival_s
+
     def rotor_commands(self, dt_s: float) -> np.ndarray:
+        """The autopilot's motor outputs (4,), 0..1, for the next ``dt_s``, on its own estimate."""
         w = self._world
         plant = w.plant
+        est = w.estimator
+        self._follow_estimator_resets()
         if not self.armed:
+            self._position_control_active = False
             return np.zeros(4)
         t = w.t_s
+        # the plant's ground contact stands in for PX4's land detector (in air, touchdown)
         if not plant.on_ground:
             self.took_off = True
             self.touchdown_t_s = math.nan
@@ -192,7 +237,7 @@ class Commander:
         if self.mode is FlightMode.OFFBOARD and t - self.setpoint_t_s > self.params["COM_OF_LOSS_T"]:
             action = int(self.params["COM_OBL_RC_ACT"])
             self._event(f"offboard lost for {self.params['COM_OF_LOSS_T']:g} s: failsafe action {action}")
-            self.set_mode(FlightMode.HOLD if action == 5 else FlightMode.LAND)
+            self._switch_mode(FlightMode.HOLD if action == 5 else FlightMode.LAND)
         if not self.took_off and t - self.armed_t_s > self.params["COM_DISARM_PRFLT"] and self.mode is not FlightMode.OFFBOARD:
             self._disarm("auto-disarm: no take-off")
             return np.zeros(4)
@@ -201,20 +246,39 @@ class Commander:
             self._disarm("auto-disarm: landed")
             return np.zeros(4)
         ap = w.autopilot
+        landed = plant.on_ground
+        q, rates, angular_accel = est.q_wxyz, est.rates_flu_rad_s, est.angular_accel_flu_rad_s2
+        flying_position = self.mode is not FlightMode.OFFBOARD and self._hold is not None \
+            and not (landed and not self.took_off)
+        if flying_position and not self._position_control_active:
+            ap.reset_position_control()
+        self._position_control_active = flying_position
         if self.mode is FlightMode.OFFBOARD and self.setpoint is not None:
             if isinstance(self.setpoint, ActuatorSetpoint):
                 return ap.actuators(self.setpoint)
-            return ap.attitude(dt_s, self.setpoint, plant.q_wxyz, plant.omega_flu_rad_s)
-        if self._hold is None or (plant.on_ground and not self.took_off):
-            idle = AttitudeSetpoint(q_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), thrust_norm=IDLE_THRUST_NORM)
-            return ap.attitude(dt_s, idle, plant.q_wxyz, plant.omega_flu_rad_s)
+            return ap.attitude(dt_s, self.setpoint, q, rates, angular_accel, landed)
+        if not flying_position:  # armed on the ground: idle, level at the present heading
+            level = frames.euler_zyx_to_quat(np.array([0.0, 0.0, est.yaw_rad]))
+            return ap.attitude(dt_s, AttitudeSetpoint(level, IDLE_THRUST_NORM), q, rates, angular_accel, landed)
+        pos = est.pos_enu_m
         target = self._hold.pos_enu_m.copy()
         vel_sp = np.zeros(3)
         if self.mode is FlightMode.LAND:
             vel_sp[2] = -self.params["MPC_LAND_SPEED"]
-            target[2] = plant.pos_enu_m[2]
-        return ap.position_hold(dt_s, target, vel_sp, self._hold.yaw_rad, plant.pos_enu_m,
-                                plant.vel_enu_m_s, plant.q_wxyz, plant.omega_flu_rad_s)
+            target[2] = pos[2]
+        return ap.position_hold(dt_s, target, vel_sp, self._hold.yaw_rad, pos, est.vel_enu_m_s, q, rates,
+                                angular_accel, landed)
+
+    def _follow_estimator_resets(self) -> None:
+        """Move the hold target with the estimate when EKF2 resets it (a first vision pose, vision
+        back after a long gap), as PX4's position controller does with the reset deltas."""
+        est = self._world.estimator
+        if est.reset_count == self._estimator_resets:
+            return
+        self._estimator_resets = est.reset_count
+        if self._hold is not None:
+            self._hold = _Hold(self._hold.pos_enu_m + est.last_reset_pos_enu_m,
+                               float(frames.wrap_angle(self._hold.yaw_rad + est.last_reset_yaw_rad)))
 
     def _disarm(self, why: str) -> None:
         self.armed = False
@@ -234,8 +298,9 @@ class SimWorld:
         self.truth = truth if truth is not None else nominal_truth(cfg)
         rng = np.random.default_rng(seed)
         self.plant = Plant(cfg, scene, seed=int(rng.integers(2 ** 31)), truth=self.truth)
-        self.autopilot = Px4LikeAutopilot(cfg)
         self.commander = Commander(self, px4_params)
+        self.autopilot = Px4StandIn(cfg, params=self.commander.params)
+        self.estimator = Px4Estimator(cfg.sim.imu.rate_hz)
         sensors_on = cfg.sim.sensors_enabled
         self.mocap_sensor = MocapSensor(cfg.sim.mocap, np.random.default_rng(rng.integers(2 ** 31)), enabled=sensors_on)
         self.imu_sensor = ImuSensor(cfg.sim.imu, np.random.default_rng(rng.integers(2 ** 31)), enabled=sensors_on,
@@ -246,7 +311,6 @@ class SimWorld:
         self._next_imu_s = 0.0
         self._imu: ImuSample | None = None
         self._step_index = 0
-        self._rotor_cmd = np.zeros(4)
         # what the joints were last told (the plant starts holding its initial angles)
         self.joint_goal: tuple[JointMode, np.ndarray] = (JointMode.POSITION, np.array(scene.start_alpha_rad, dtype=float))
         self.mocap_sensor.record(0.0, self.plant.pos_enu_m, self.plant.q_wxyz)
@@ -260,8 +324,7 @@ class SimWorld:
         plant = self.plant
         while plant.t_s + 0.5 * self.physics_dt_s < t_s:
             if self._step_index % AUTOPILOT_DIVIDER == 0:
-                self._rotor_cmd = self.commander.rotor_commands(AUTOPILOT_DIVIDER * self.physics_dt_s)
-                plant.set_rotor_thrust_cmd(self._rotor_cmd)
+                plant.set_motor_outputs(self.commander.rotor_commands(AUTOPILOT_DIVIDER * self.physics_dt_s))
             crossing = plant.t_s + 1.5 * self.physics_dt_s >= self.mocap_sensor.next_capture_s
             if crossing:  # the sensor interpolates between the records around each capture instant
                 self.mocap_sensor.record(plant.t_s, plant.pos_enu_m, plant.q_wxyz)
@@ -269,18 +332,22 @@ class SimWorld:
             self._step_index += 1
             if crossing:
                 self.mocap_sensor.record(plant.t_s, plant.pos_enu_m, plant.q_wxyz)
+            self.commander.receive(plant.t_s)
             if plant.t_s + 1e-12 >= self._next_imu_s:
                 self._imu = self.imu_sensor.sample(plant.t_s, plant.omega_flu_rad_s, plant.specific_force_flu_m_s2,
                                                    plant.rotor_thrust_n)
+                self.estimator.imu(self._imu)
                 self._next_imu_s += self._imu_period_s
 
     # --- readings ---------------------------------------------------------------------------
 
     def telemetry(self) -> VehicleTelemetry:
-        c, p = self.commander, self.plant
+        """What PX4 reports: its estimated attitude and rates; in air from the land detector's
+        stand-in, the plant's ground contact."""
+        c, p, est = self.commander, self.plant, self.estimator
         return VehicleTelemetry(
             t_s=p.t_s, armed=c.armed, flight_mode=c.mode, in_air=not p.on_ground,
-            q_wxyz=p.q_wxyz.copy(), rates_flu_rad_s=p.omega_flu_rad_s.copy(), imu=self._imu,
+            q_wxyz=est.q_wxyz, rates_flu_rad_s=est.rates_flu_rad_s, imu=self._imu,
             battery_v=BATTERY_V, health_ok=True)
 
     def imu(self) -> ImuSample | None:
