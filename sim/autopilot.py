@@ -76,7 +76,6 @@ from companion.config import VehicleConfig
 from companion.frames import GRAVITY_M_S2
 from companion.types import ActuatorSetpoint, AttitudeSetpoint
 
-from .px4_estimator import AngularVelocityFilter
 
 # --- parameters -----------------------------------------------------------------------------------
 # mc_att_control_params.c
@@ -455,37 +454,3 @@ class Px4StandIn:
                 else:
                     pos[axis] = pos[axis] | low
         self.saturation_positive, self.saturation_negative = pos, neg
-
-
-class Px4LikeAutopilot(Px4StandIn):
-    """The stand-in for a caller that flies a plant on states it measures itself and commands
-    rotor thrust in newtons (tests/integration/test_closed_loop.py): the body rates it is given
-    pass PX4's control-path gyro filters here (at the rate of the calls), and the motor outputs
-    come back as ``u · thrust_max_n`` of the nominal rotors (thrust linear in the command,
-    ``THR_MDL_FAC`` = 0, SRC default)."""
-
-    def __init__(self, cfg: VehicleConfig, batch_shape: tuple[int, ...] = (), params: Mapping[str, float] | None = None):
-        self._thrust_max_n = cfg.rotors.thrust_max_n
-        self._gyro: AngularVelocityFilter | None = None
-        super().__init__(cfg, batch_shape, params)
-
-    def _filtered(self, dt_s: float, omega_flu_rad_s) -> tuple[np.ndarray, np.ndarray]:
-        if self._gyro is None:
-            self._gyro = AngularVelocityFilter(1.0 / dt_s)
-        shape = self.batch_shape
-        self._gyro.update(dt_s, self._ops.components(omega_flu_rad_s, shape, 3))
-        return self._ops.stack(shape, *self._gyro.rates), self._ops.stack(shape, *self._gyro.angular_accel)
-
-    def actuators(self, sp: ActuatorSetpoint) -> np.ndarray:
-        return super().actuators(sp) * self._thrust_max_n
-
-    def attitude(self, dt_s: float, sp: AttitudeSetpoint, q_wxyz,  # type: ignore[override]
-                 omega_flu_rad_s) -> np.ndarray:
-        rates, accel = self._filtered(dt_s, omega_flu_rad_s)
-        return super().attitude(dt_s, sp, q_wxyz, rates, accel) * self._thrust_max_n
-
-    def position_hold(self, dt_s: float, pos_sp_enu_m, vel_sp_enu_m_s, yaw_sp_rad,  # type: ignore[override]
-                      pos_enu_m, vel_enu_m_s, q_wxyz, omega_flu_rad_s) -> np.ndarray:
-        rates, accel = self._filtered(dt_s, omega_flu_rad_s)
-        return super().position_hold(dt_s, pos_sp_enu_m, vel_sp_enu_m_s, yaw_sp_rad, pos_enu_m, vel_enu_m_s, q_wxyz,
-                                     rates, accel) * self._thrust_max_n

@@ -21,7 +21,8 @@ from companion.control import make_controller
 from companion.control.allocation import to_actuator_setpoint, to_attitude_setpoint, to_joint_command
 from companion.frames import GRAVITY_M_S2
 from companion.model import ModelParams, UamModel
-from sim.autopilot import Px4LikeAutopilot
+from sim.autopilot import Px4StandIn
+from sim.px4_estimator import AngularVelocityFilter
 from sim.gripper import SceneObject
 from sim.plant import Plant, Scene
 from sim.world import AUTOPILOT_DIVIDER  # the autopilot's loops at 250 Hz, as the simulated world runs them
@@ -71,14 +72,22 @@ def fly(cfg, name, seconds, reference, scene=None, settle_s=1.0, seed=0, loop_hz
     scene = scene or Scene(start_pos_enu_m=(0.0, 0.0, 1.0), start_alpha_rad=TAKEOFF_ALPHA)
     if loop_hz:
         cfg = with_changes(cfg, loop=with_changes(cfg.loop, rate_hz=loop_hz))
-    plant, autopilot = Plant(cfg, scene, seed=seed), Px4LikeAutopilot(cfg)
+    plant, autopilot = Plant(cfg, scene, seed=seed), Px4StandIn(cfg)
     controller = make_controller(name, cfg)
     rng = np.random.default_rng(seed + 1000)
     start = plant.chi
     hold_dt = AUTOPILOT_DIVIDER * plant.dt_s
+    # these tests isolate the controllers: the autopilot flies on the plant's true state, its
+    # body rates through PX4's control-path gyro filters
+    gyro = AngularVelocityFilter(1.0 / hold_dt)
+
+    def filtered_rates():
+        gyro.update(hold_dt, plant.omega_flu_rad_s.tolist())
+        return np.array(gyro.rates), np.array(gyro.angular_accel)
+
     for _ in range(int(round(settle_s / hold_dt))):
-        plant.set_rotor_thrust_cmd(autopilot.position_hold(hold_dt, start[0:3], np.zeros(3), start[5], plant.pos_enu_m,
-                                                           plant.vel_enu_m_s, plant.q_wxyz, plant.omega_flu_rad_s))
+        plant.set_motor_outputs(autopilot.position_hold(hold_dt, start[0:3], np.zeros(3), start[5], plant.pos_enu_m,
+                                                        plant.vel_enu_m_s, plant.q_wxyz, *filtered_rates()))
         plant.step(AUTOPILOT_DIVIDER)
     t0, ratio = plant.t_s, int(round(cfg.sim.physics_rate_hz / cfg.loop.rate_hz))
     attitude_mode = cfg.control.output_mode == "attitude"
@@ -105,10 +114,10 @@ def fly(cfg, name, seconds, reference, scene=None, settle_s=1.0, seed=0, loop_hz
                 watch(t, plant)
         if k % AUTOPILOT_DIVIDER == 0:
             if attitude_mode:
-                rotor = autopilot.attitude(AUTOPILOT_DIVIDER * plant.dt_s, setpoint, plant.q_wxyz, plant.omega_flu_rad_s)
+                motors = autopilot.attitude(hold_dt, setpoint, plant.q_wxyz, *filtered_rates())
             else:
-                rotor = autopilot.actuators(setpoint)
-            plant.set_rotor_thrust_cmd(rotor)
+                motors = autopilot.actuators(setpoint)
+            plant.set_motor_outputs(motors)
         plant.step()
     events = [(t - t0, kind, detail) for t, kind, detail in plant.events]
     return Flight(np.array(log["t"]), np.array(log["chi"]), np.array(log["dchi"]), np.array(log["chi_d"]),
@@ -241,12 +250,19 @@ def test_adaptive_estimates_stay_bounded_over_a_long_run_with_disturbances():
         ddchi[0:2] = -0.3 * w * w * np.array([np.cos(w * t), np.sin(w * t)])
         return chi, dchi, ddchi
 
-    flight = fly(vehicle(wind=True), "adaptive", 24.0, circle, seed=3)
+    flight_cfg = vehicle(wind=True)
+    flight = fly(flight_cfg, "adaptive", 24.0, circle, seed=3)
     k_hat = np.column_stack([flight.diagnostics[f"k_hat{i}"] for i in range(3)])
-    middle, last = (flight.t_s > 8) & (flight.t_s <= 16), flight.t_s > 16
+    last = flight.t_s > 16
     assert np.all(k_hat > 0.0)
     assert np.all(k_hat[flight.t_s > 8].max(axis=0) < [0.35, 0.08, 0.05])  # (measured 0.28, 0.056, 0.029)
-    assert np.all(k_hat[last].max(axis=0) < 1.2 * k_hat[middle].max(axis=0))  # no drift: ultimately bounded
+    # no drift: the leakage keeps each K̂i under the larger of where it was and the steady value of
+    # its own forcing, ‖s‖‖ξ‖^i / νi (the forcing held over each step, as the law integrates it)
+    nu = np.array(flight_cfg.control.adaptive.nu)
+    forcing = flight.diagnostics["s_norm"][:, None] * flight.diagnostics["xi_norm"][:, None] ** np.arange(3.0) / nu
+    after = np.flatnonzero(flight.t_s > 8)
+    ceiling = np.maximum(k_hat[after[0]], np.maximum.accumulate(forcing[after[0]:after[-1]], axis=0))
+    assert np.all(k_hat[after[1:]] <= ceiling * (1 + 1e-9))
     assert flight.diagnostics["s_norm"][flight.t_s > 8].max() < 0.7  # (measured 0.59)
     # the circle's 0.785 rad/s is at the printed gains' bandwidth: the error is large but bounded
     assert np.linalg.norm(flight.chi[last, 0:3] - flight.chi_d[last, 0:3], axis=-1).max() < 0.55
