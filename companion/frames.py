@@ -3,8 +3,9 @@
 Conventions (see DESIGN.md):
 
 * World frame **ENU** (x east, y north, z up). Body frame **FLU** (x forward, y left, z up).
-* PX4 speaks **NED** world and **FRD** body; only ``drivers/mavsdk_link.py`` and
-  ``sim/emulators/px4.py`` use those, through the functions here.
+* PX4 speaks **NED** world and **FRD** body; only ``drivers/mavsdk_link.py``,
+  ``sim/emulators/px4.py`` and the PX4 stand-in's rate loop and mixer (``sim/autopilot.py``,
+  written in PX4's FRD as PX4 is) use those, through the functions here.
 * Motive streams a right-handed **Y-up** frame by default (optionally Z-up). Its X axis is taken
   as north and its Z axis as east, so that NED = (X, Z, −Y), the mapping PX4's external-vision
   guide uses; a rigid body defined with its nose on +X and its top on +Y is then FRD/FLU.

@@ -13,8 +13,9 @@ Dynamixel and Jrk emulators read and drive that same world under the PX4 emulato
 Run it on its own (``aerograsp emulate`` or ``python -m sim.emulated``): it writes the endpoints
 as JSON (atomically: a reader never sees half a file) and serves until SIGTERM or SIGINT, then
 stops every emulator and removes its ptys and FIFOs. ``--spec-json`` gives the vehicle config, the
-scene and the seed (what the ``emulated`` backend passes); without it the shipped vehicle and
-the scene of ``--mission`` (default: an empty floor) are used.
+scene, the seed and the truth vehicle (what the ``emulated`` backend passes); without it the
+vehicle of ``--vehicle`` flies over an empty floor (``aerograsp emulate --mission`` takes a
+mission's scene: missions are the composition root's, which ``sim`` never imports).
 """
 
 from __future__ import annotations
@@ -231,21 +232,11 @@ async def serve(cfg: VehicleConfig, scene: Scene, seed: int, endpoints_path: Pat
             loop.remove_signal_handler(sig)
 
 
-def scene_of_mission(name: str | None, cfg: VehicleConfig) -> Scene:
-    if name is None:
-        return Scene()
-    from companion.wiring import scene_for
-    from missions import load_mission
-
-    return scene_for(load_mission(name, vehicle=cfg))
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--endpoints-json", type=Path, help="write the endpoints here")
     parser.add_argument("--spec-json", type=Path, help="vehicle config, scene and seed (from the emulated backend)")
     parser.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
-    parser.add_argument("--mission", help="take the scene (start pose, objects) from this mission")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--truth", default="randomized", help="the simulated vehicle: nominal, randomized or a truth file")
     args = parser.parse_args(argv)
@@ -253,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg, scene, seed, truth = parse_spec(args.spec_json.read_text(encoding="utf-8"))
     else:
         cfg = load_vehicle(args.vehicle)
-        scene, seed = scene_of_mission(args.mission, cfg), args.seed
+        scene, seed = Scene(), args.seed  # an empty floor; `aerograsp emulate --mission` takes a mission's scene
         truth = make_truth(args.truth, cfg, seed)
     asyncio.run(serve(cfg, scene, seed, args.endpoints_json,
                       announce=lambda text: print(text, flush=True), truth=truth))

@@ -695,12 +695,13 @@ class Px4Emulator:
     # --- what the emulated EKF2 and sensors report ------------------------------------------------
 
     def _attitude_ned_frd(self) -> tuple[np.ndarray, np.ndarray]:
-        """(q_ned_frd, body rates FRD in rad/s): EKF2's attitude is the true one [ASM]. Computed once
-        per world step: several streams fall due together and the conversion is not cheap."""
-        p = self.world.plant
-        if self._attitude_t_s != p.t_s:
-            self._attitude = (frames.quat_enu_flu_to_ned_frd(p.q_wxyz), frames.flu_to_frd(p.omega_flu_rad_s))
-            self._attitude_t_s = p.t_s
+        """(q_ned_frd, body rates FRD in rad/s): the PX4 stand-in's own estimate (sim/px4_estimator.py),
+        as EKF2's. Computed once per world step: several streams fall due together and the
+        conversion is not cheap."""
+        t_s, est = self.world.t_s, self.world.estimator
+        if self._attitude_t_s != t_s:
+            self._attitude = (frames.quat_enu_flu_to_ned_frd(est.q_wxyz), frames.flu_to_frd(est.rates_flu_rad_s))
+            self._attitude_t_s = t_s
         return self._attitude
 
     def _heading_rad(self) -> float:
@@ -709,12 +710,12 @@ class Px4Emulator:
         return float(frames.quat_to_euler_zyx(q_ned_frd)[2]) % (2 * math.pi)
 
     def _estimate(self) -> Estimate:
-        """Aided, the true position and velocity; unaided, EKF2 holds the last position, at rest [ASM:
-        its constant-position mode, without the dead-reckoning drift]."""
+        """Aided, the stand-in's estimated position and velocity; unaided, EKF2 holds the last
+        position, at rest [ASM: its constant-position mode, without the dead-reckoning drift]."""
         if self._ev_fresh():
-            p = self.world.plant
-            self._held_pos_ned_m = frames.enu_to_ned(p.pos_enu_m)
-            return Estimate(self._held_pos_ned_m, frames.enu_to_ned(p.vel_enu_m_s), aided=True)
+            est = self.world.estimator
+            self._held_pos_ned_m = frames.enu_to_ned(est.pos_enu_m)
+            return Estimate(self._held_pos_ned_m, frames.enu_to_ned(est.vel_enu_m_s), aided=True)
         return Estimate(self._held_pos_ned_m, np.zeros(3), aided=False)
 
     def _has_global_position(self, estimate: Estimate) -> bool:

@@ -377,14 +377,7 @@ def _reach(start: str) -> dict[str, list[str]]:
 
 SIM_MODULES = sorted(".".join(p.relative_to(REPO).with_suffix("").parts).removesuffix(".__init__")
                      for p in (REPO / "sim").rglob("*.py"))
-# sim/emulated.py (not this module's) looks up a mission's scene through the composition root,
-# which brings the whole brain: reported, to be moved out of sim/
-KNOWN_VIOLATIONS = {"sim.emulated": "companion.wiring → companion.app"}
-
-
-@pytest.mark.parametrize("module", [
-    pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=KNOWN_VIOLATIONS[m])) if m in KNOWN_VIOLATIONS else m
-    for m in SIM_MODULES])
+@pytest.mark.parametrize("module", SIM_MODULES)
 def test_no_sim_module_reaches_the_companions_brain(module):
     reached = _reach(module)
     bad = {m: " → ".join(path) for m, path in reached.items() if m.startswith(FORBIDDEN)}

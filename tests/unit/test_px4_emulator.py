@@ -98,10 +98,20 @@ def ack_for(command: int):
     return lambda msg: msg.get_type() == "COMMAND_ACK" and msg.command == command
 
 
-def odometry(frame_id: int = mavlink.MAV_FRAME_LOCAL_FRD, estimator: int = mavlink.MAV_ESTIMATOR_TYPE_VISION):
+def odometry(frame_id: int = mavlink.MAV_FRAME_LOCAL_FRD, estimator: int = mavlink.MAV_ESTIMATOR_TYPE_VISION,
+             pos_ned_m=(0.0, 0.0, 0.0), q_ned_frd=(1.0, 0.0, 0.0, 0.0)):
     cov = [1e-6] * 21
-    return mavlink.MAVLink_odometry_message(0, frame_id, mavlink.MAV_FRAME_BODY_FRD, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+    return mavlink.MAVLink_odometry_message(0, frame_id, mavlink.MAV_FRAME_BODY_FRD, *map(float, pos_ned_m),
+                                            [float(v) for v in q_ned_frd],
                                             NAN, NAN, NAN, NAN, NAN, NAN, cov, [NAN] * 21, 0, estimator, 100)
+
+
+def true_odometry(emulator) -> "mavlink.MAVLink_odometry_message":
+    """What the companion forwards: the vehicle's pose as the mocap sees it (here exactly). The
+    emulator reports its EKF2 stand-in's estimate, which follows the vision it is given."""
+    with emulator.world_lock:
+        plant = emulator.world.plant
+        return odometry(pos_ned_m=frames.enu_to_ned(plant.pos_enu_m), q_ned_frd=frames.quat_enu_flu_to_ned_frd(plant.q_wxyz))
 
 
 def attitude_target(thrust: float, type_mask: int = 7):
@@ -323,7 +333,7 @@ def true_position_ned(emulator: Px4Emulator) -> np.ndarray:
 def test_px4_1_13_streams_local_position_only_with_external_vision(make_vehicle):
     emulator, companion = make_vehicle(px4_version=(1, 13, 3))
     assert not of_type(companion.pump(0.3), "LOCAL_POSITION_NED")
-    companion.send(odometry())
+    companion.send(true_odometry(emulator))
     got = companion.pump(0.3)
     local = of_type(got, "LOCAL_POSITION_NED")[-1]
     assert (local.x, local.y, local.z) == pytest.approx(tuple(true_position_ned(emulator)), abs=REST_JITTER_M)
@@ -346,18 +356,20 @@ def test_px4_1_15_streams_local_position_and_odometry_unaided_held_at_rest(vehic
     unaided = companion.wait_for(lambda m: m.get_type() == "ESTIMATOR_STATUS", within_s=1.5)
     assert unaided.flags & mavlink.ESTIMATOR_CONST_POS_MODE
 
-    companion.send(odometry())
+    companion.send(true_odometry(emulator))
     got = companion.pump(0.3)
     pos_ned = tuple(true_position_ned(emulator))
     local, odom = of_type(got, "LOCAL_POSITION_NED")[-1], of_type(got, "ODOMETRY")[-1]
     assert (local.x, local.y, local.z) == pytest.approx(pos_ned, abs=REST_JITTER_M)
     assert (odom.x, odom.y, odom.z) == pytest.approx(pos_ned, abs=REST_JITTER_M)
-    aided = companion.wait_for(lambda m: m.get_type() == "ESTIMATOR_STATUS", within_s=1.5, keep_sending=odometry)
+    aided = companion.wait_for(lambda m: m.get_type() == "ESTIMATOR_STATUS", within_s=1.5,
+                               keep_sending=lambda: true_odometry(emulator))
     assert aided.flags & mavlink.ESTIMATOR_POS_HORIZ_REL and not aided.flags & mavlink.ESTIMATOR_CONST_POS_MODE
 
 
 def test_attitude_angles_are_the_quaternions_euler_angles(make_vehicle):
-    _, companion = make_vehicle(scene=Scene(start_yaw_rad=0.5))  # nose 0.5 rad left of east
+    emulator, companion = make_vehicle(scene=Scene(start_yaw_rad=0.5))  # nose 0.5 rad left of east
+    companion.send(true_odometry(emulator))  # with no magnetometer, EKF2 takes its heading from vision
     got = companion.pump(0.3)
     quaternions = {m.time_boot_ms: m for m in of_type(got, "ATTITUDE_QUATERNION")}
     pairs = [(euler, quaternions[euler.time_boot_ms]) for euler in of_type(got, "ATTITUDE")
@@ -387,7 +399,7 @@ def test_barometer_streams_always_and_estimator_heights_only_with_vision(vehicle
     hud = of_type(got, "VFR_HUD")[-1]
     assert math.isnan(hud.airspeed) and hud.groundspeed == 0.0 and hud.throttle == 0
     assert hud.alt == pytest.approx(height_m, abs=REST_JITTER_M)
-    companion.send(odometry())
+    companion.send(true_odometry(emulator))
     altitude = of_type(companion.pump(0.3), "ALTITUDE")[-1]
     assert altitude.altitude_local == pytest.approx(height_m, abs=REST_JITTER_M)
     assert altitude.altitude_relative == pytest.approx(altitude.altitude_local)  # no home altitude yet
@@ -405,7 +417,7 @@ def test_global_position_needs_an_origin_and_vision(vehicle):
     assert not of_type(got, "GPS_GLOBAL_ORIGIN")  # sent again only when it changes
     assert not of_type(got, "GLOBAL_POSITION_INT") and not of_type(got, "HOME_POSITION")  # not aided yet
 
-    companion.send(odometry())
+    companion.send(true_odometry(emulator))
     gpos = companion.wait_for(lambda m: m.get_type() == "GLOBAL_POSITION_INT", within_s=0.5)
     north_m, east_m, down_m = true_position_ned(emulator)
     assert (gpos.lat - lat_e7) * 1e-7 == pytest.approx(math.degrees(north_m / EARTH_RADIUS_M), abs=2e-7)
