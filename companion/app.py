@@ -120,7 +120,8 @@ class Companion:
         self.estimator = StateEstimator(safety=cfg.safety)
         self.hover_thrust = HoverThrustEstimator(cfg.control.hover_thrust_norm) \
             if cfg.control.hover_thrust_estimator else None
-        self._thrust_z_norm = 0.0  # the vertical part of the collective last sent
+        self._thrust_z_norm = 0.0  # the vertical part of the collective the rotors deliver (departure 4)
+        self._hover_thrust_imu_t_s = -math.inf  # the IMU sample departure 4 fused last
         self.failsafe = FailsafeMachine(cfg.safety)
         self.log = log
         self.progress = progress
@@ -366,9 +367,9 @@ class Companion:
         hover = self._hover_thrust_norm(dt, est, tel)
         setpoint = (to_actuator_setpoint if self.output_mode is OutputMode.TORQUE else to_attitude_setpoint)(
             out, self.cfg, hover)
-        self._thrust_z_norm = float(setpoint.thrust_norm) * float(frames.body_z_axis_from_euler(est.chi[3:6])[2])
         if self._landing():
             setpoint = await self._landing_setpoint(t_s, est, setpoint)
+        self._note_thrust_sent(dt, setpoint, est)
         # a command a device refuses is a failsafe reason for the next tick, not the end of the run:
         # the autopilot keeps the last setpoint it took, the servos their last goal
         try:
@@ -397,14 +398,24 @@ class Companion:
         self._refused_commands.append(f"{what} refused by the device ({exc})")
 
     def _hover_thrust_norm(self, dt: float, est: StateEstimate, tel: VehicleTelemetry | None) -> float | None:
-        """Departure 4's estimate (None when it is off): fed the vertical specific force of the
-        latest IMU sample against the collective sent on the previous tick, in the air only."""
+        """Departure 4's estimate (None when it is off): each new IMU sample's vertical specific
+        force against the collective the rotors deliver by now, in the air only."""
         if self.hover_thrust is None:
             return None
-        if tel is not None and tel.imu is not None:
-            up = frames.euler_zyx_to_rotmat(est.chi[3:6])[2] @ tel.imu.accel_flu_m_s2
+        imu = tel.imu if tel is not None else None
+        if imu is not None and imu.t_s > self._hover_thrust_imu_t_s:
+            self._hover_thrust_imu_t_s = imu.t_s
+            up = frames.euler_zyx_to_rotmat(est.chi[3:6])[2] @ imu.accel_flu_m_s2
             self.hover_thrust.update(dt, self._thrust_z_norm, up, tel.in_air)
         return float(self.hover_thrust.hover_thrust_norm)
+
+    def _note_thrust_sent(self, dt: float, setpoint, est: StateEstimate) -> None:
+        """The vertical collective the rotors deliver: what was sent (after any landing override),
+        through the nominal rotor lag (the rotors take ``time_constant_s`` to follow)."""
+        sent_z = float(setpoint.thrust_norm) * float(frames.body_z_axis_from_euler(est.chi[3:6])[2])
+        tc = self.cfg.rotors.time_constant_s
+        follow = 1.0 - math.exp(-dt / tc) if tc > 0.0 else 1.0
+        self._thrust_z_norm += follow * (sent_z - self._thrust_z_norm)
 
     def _reasons(self, t_s: float, est: StateEstimate, tel, joints) -> list[str]:
         cfg = self.cfg.safety

@@ -21,8 +21,10 @@ CONTROLLERS = ("adaptive", "asmc", "pid")
 
 
 SEED_MAX = 2**32 - 1  # the simulator's generators take any non-negative integer; 32 bits is plenty and stays printable
+TRUTH_KINDS = ("randomized", "nominal")
 TRUTH_HELP = ("the simulated vehicle: randomized (the default: drawn within the vehicle file's [truth] tolerances "
-              "from --seed), nominal (the vehicle file exactly) or a truth file (TOML of true figures)")
+              "from --seed), nominal (the vehicle file exactly) or a truth file (TOML of true figures); "
+              "simulator and emulator only")
 JSON_HELP = "also write the result as JSON to this file (- for standard output; the text then goes to stderr)"
 
 # What each exit code means (README: Commands); an error's own ``exit_code`` is one of these.
@@ -35,7 +37,7 @@ EXIT_CODES = {0: "success", 1: "refused or failed (the daemon said no; an unexpe
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
     p.add_argument("--seed", type=int, default=0, help=f"seed of every random process in the simulator (0…{SEED_MAX})")
-    p.add_argument("--truth", default="randomized", help=TRUTH_HELP)
+    p.add_argument("--truth", help=TRUTH_HELP)
     p.add_argument("--out", type=Path, help="run directory for the log, summary and figures (default: runs/<mission>-<controller>-seed<N>)")
 
 
@@ -90,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     emu.add_argument("--mission", help="take the scene (start pose, objects) from this mission (default: empty floor)")
     emu.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
     emu.add_argument("--seed", type=int, default=0, help=f"seed of every random process in the simulator (0…{SEED_MAX})")
-    emu.add_argument("--truth", default="randomized", help=TRUTH_HELP)
+    emu.add_argument("--truth", help=TRUTH_HELP)
     emu.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
                      help="override an emulated PX4 parameter (e.g. COM_OBL_RC_ACT=5); repeatable")
 
@@ -174,6 +176,15 @@ def _check_args(args: argparse.Namespace) -> None:
     lines = getattr(args, "lines", None)
     if lines is not None and not 1 <= lines <= 1000:
         raise field_error("--lines", lines, "must be an integer within [1, 1000]")
+    truth = getattr(args, "truth", None)
+    if truth is not None and truth not in TRUTH_KINDS:
+        from .config import read_toml
+
+        if not truth.strip():
+            raise field_error("--truth", truth, "must be randomized, nominal or a truth file")
+        read_toml(Path(truth), "--truth file")  # readable TOML now; its figures are checked against the vehicle
+    if truth is not None and getattr(args, "backend", "sim") == "hardware":
+        raise field_error("--truth", truth, "applies to the simulator and the emulator only: the hardware is its own truth")
     if isinstance(getattr(args, "json", None), Path):
         check_output_file("--json", args.json)
     if getattr(args, "endpoints_json", None) is not None:
@@ -232,7 +243,7 @@ def _emulate(args: argparse.Namespace) -> int:
 
     cfg = load_vehicle(args.vehicle)
     mission = load_mission(args.mission, vehicle=cfg) if args.mission else None
-    emulate(cfg, mission, args.seed, args.endpoints_json, _px4_params(args.px4_param), truth=args.truth)
+    emulate(cfg, mission, args.seed, args.endpoints_json, _px4_params(args.px4_param), truth=args.truth or "randomized")
     return 0
 
 

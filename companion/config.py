@@ -367,7 +367,7 @@ class GripperConfig(Section):
 
 @dataclass(frozen=True)
 class AeroConfig(Section):
-    """Aerodynamic disturbances that grow with the state (sim/aero.py says where each comes from)."""
+    """Aerodynamic disturbances that grow with the state (sim/plant.py, ``Plant._aero`` and ``_ground_effect_gains``, says where each comes from)."""
 
     enabled: bool = spec(True, basis="ASM")
     air_density_kg_m3: float = spec(1.2, lo=0.5, hi=1.5, basis="SRC", doc="ISA sea level, 20 °C ≈ 1.20")

@@ -265,10 +265,10 @@ class Daemon:
                                 truth=flight.truth)
         except AerograspError as exc:
             summary = {"mission": flight.mission_id, "outcome": flight_failure(exc, flew=flight.companion.loop is not None),
-                       "log": str(flight.run_dir / "flight.mcap")}
+                       "truth": flight.truth, "log": str(flight.run_dir / "flight.mcap")}
         except Exception as exc:
             summary = {"mission": flight.mission_id, "outcome": f"error: {type(exc).__name__}: {exc}",
-                       "log": str(flight.run_dir / "flight.mcap")}
+                       "truth": flight.truth, "log": str(flight.run_dir / "flight.mcap")}
         finally:
             self._busy_since = time.monotonic()
             if flight.companion.loop is not None:

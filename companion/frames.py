@@ -142,6 +142,15 @@ def quat_from_small_rotation(rotvec_rad: np.ndarray) -> np.ndarray:
     return quat_normalize(np.concatenate([np.ones(half.shape[:-1] + (1,)), half], axis=-1))
 
 
+def quat_from_rotation_vector(rotvec_rad) -> np.ndarray:
+    """The unit quaternion of a rotation vector (axis × angle), exactly; the inverse of :func:`rotation_vector`."""
+    v = np.asarray(rotvec_rad, dtype=float)
+    angle = np.linalg.norm(v, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    scale = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
+    return np.concatenate([np.cos(half), v * scale], axis=-1)
+
+
 def rotation_vector(q_wxyz: np.ndarray) -> np.ndarray:
     """The rotation vector (axis × angle, angle ≤ π) of a unit quaternion."""
     q = np.asarray(q_wxyz, dtype=float)

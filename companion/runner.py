@@ -19,12 +19,13 @@ from typing import Callable
 from . import __version__
 from .app import Companion, RunResult
 from .config import SiteConfig, VehicleConfig, load_vehicle
+from .errors import ConfigError
 from .flightlog import FlightLog, dumps_json_safe
 from .report import (DOF_KEYS, closed_by_of, comparison_table, controller_comparison, find_logs, report_from_log,
                      report_from_logs)
 from .report import paper_rows as _paper_rows
 from .outputs import prepare_output_dir
-from .wiring import open_backend
+from .wiring import open_backend, simulated_truth
 
 RUNS_DIR = Path("runs")
 
@@ -54,6 +55,7 @@ def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = 
         site: SiteConfig | None = None, truth: str = "randomized") -> dict:
     """Fly one mission on a backend and write its run directory; returns the summary. ``truth``
     is the simulated vehicle's (``--truth``); the hardware has its own."""
+    vehicle_truth = simulated_truth(backend, truth, cfg, seed)  # a bad truth file stops here, before any output
     out_dir = prepare_output_dir("--out", out_dir if out_dir is not None else
                                  RUNS_DIR / f"{mission.id.replace(':', '-')}-{controller}-seed{seed}")
     log_path = out_dir / "flight.mcap"
@@ -61,7 +63,7 @@ def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = 
                 "output_mode": cfg.control.output_mode, "joint_mode": cfg.joints.mode, "software": __version__,
                 "vehicle": cfg.name}
     wall0 = time.monotonic()
-    with open_backend(backend, cfg, mission, seed=seed, realtime=realtime, site=site, truth=truth) as be:
+    with open_backend(backend, cfg, mission, seed=seed, realtime=realtime, site=site, truth=vehicle_truth) as be:
         truth_summary = be.truth_summary(cfg)
         if truth_summary is not None:
             metadata["truth"] = truth_summary["kind"]
@@ -134,9 +136,12 @@ def run_command(args) -> dict:
 
     mission = load_mission(args.mission, vehicle=cfg)
     backend = _choose_backend(args.backend, cfg, args.site_config, print)
+    if backend == "hardware" and args.truth is not None:
+        raise ConfigError(f"--truth = {args.truth!r}: hardware was found, and the hardware is its own truth "
+                          "(pass --backend sim to dry-run)")
     summary = fly(cfg, mission, backend=backend, controller=args.controller, seed=args.seed, out_dir=args.out,
                   realtime=args.realtime, progress=None if args.quiet else _progress_printer(), site=args.site_config,
-                  truth=args.truth)
+                  truth=args.truth or "randomized")
     _print_summary(summary)
     return summary
 
@@ -149,7 +154,6 @@ def compare_command(args) -> dict:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     unknown = [c for c in controllers if c not in ("adaptive", "asmc", "pid")]
     if unknown or not controllers:
-        from .errors import ConfigError
         raise ConfigError(f"--controllers = {args.controllers!r}: each must be one of adaptive, asmc, pid")
     base = args.out or RUNS_DIR / f"compare-{mission.id.replace(':', '-')}-seed{args.seed}"
     grasp_expected = any(step.kind == "wait_grasp" for step in mission.steps)
@@ -157,7 +161,8 @@ def compare_command(args) -> dict:
     for controller in controllers:
         print(f"flying {mission.id} with {controller} …", flush=True)
         flights[controller] = fly(cfg, mission, backend="sim", controller=controller, seed=args.seed,
-                                  out_dir=base / controller, progress=_progress_printer(), truth=args.truth)
+                                  out_dir=base / controller, progress=_progress_printer(),
+                                  truth=args.truth or "randomized")
         held = (" · object held" if flights[controller]["grasp"]["held"] else " · object NOT held") if grasp_expected else ""
         print(f"  {controller}: {flights[controller]['outcome']}{held}", flush=True)
     comparison = controller_comparison(mission.id, flights, grasp_expected=grasp_expected)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import sys
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -217,15 +218,24 @@ def emulate(cfg: VehicleConfig, mission, seed: int, endpoints_json, px4_params: 
                       px4_params=px4_params, truth=make_truth(truth, cfg, seed)))
 
 
+def simulated_truth(backend: str, truth, cfg: VehicleConfig, seed: int):
+    """The true vehicle a simulated backend flies (``--truth``: nominal, randomized, a truth
+    file's path, or one already made); None for the hardware, which is its own."""
+    if backend not in ("sim", "emulated"):
+        return None
+    if not isinstance(truth, (str, os.PathLike)):
+        return truth
+    from sim.truth import make_truth
+
+    return make_truth(truth, cfg, seed)
+
+
 @contextlib.contextmanager
 def open_backend(name: str, cfg: VehicleConfig, mission, seed: int = 0, realtime: bool = False,
-                 site: SiteConfig | None = None, truth: str = "randomized"):
+                 site: SiteConfig | None = None, truth="randomized"):
     """Yield the Backend for ``name``; its devices are closed by the Companion that uses them.
-    ``truth`` (``--truth``: nominal, randomized or a truth file) is the simulated vehicle's."""
-    if name in ("sim", "emulated"):
-        from sim.truth import make_truth
-
-        vehicle_truth = make_truth(truth, cfg, seed)
+    ``truth`` is the simulated vehicle's (see :func:`simulated_truth`)."""
+    vehicle_truth = simulated_truth(name, truth, cfg, seed)
     if name == "sim":
         yield sim_backend(cfg, mission, seed, realtime, truth=vehicle_truth)
         return

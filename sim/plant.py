@@ -89,7 +89,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion import _uam_dynamics as gen
-from companion.config import VehicleConfig
+from companion.config import VehicleConfig, with_changes
 from companion.errors import InputRejected, field_error
 from companion.frames import euler_zyx_to_quat, euler_zyx_to_rotmat
 from companion.model import ModelParams, UamModel
@@ -228,7 +228,9 @@ class Plant:
     def __init__(self, cfg: VehicleConfig, scene: Scene, seed=0, batch_shape: tuple[int, ...] = (),
                  truth: TruthVehicle | None = None):
         self.truth = truth if truth is not None else nominal_truth(cfg)
-        cfg = self.truth.vehicle  # the true physical figures; the other sections are the vehicle file's
+        true = self.truth.vehicle
+        # the true physical figures; every other section (simulator, gripper, joints) is ``cfg``'s
+        cfg = with_changes(cfg, body=true.body, link1=true.link1, link2=true.link2)
         self.cfg = cfg
         self.scene = scene
         self.batch_shape = tuple(int(n) for n in batch_shape)
@@ -261,13 +263,15 @@ class Plant:
         self._aero_on = aero.enabled and cfg.sim.disturbances_enabled
         self._ground_effect = self._aero_on and aero.ground_effect
         self._rotor_plane_z_m = aero.rotor_plane_height_m - cz
-        self._wake_band_m = (half_span - aero.prop_radius_m, half_span + aero.prop_radius_m)
+        # the rotors' x-span, front and rear, from the true COM (where the arm's geometry is taken)
+        self._wake_bands_m = ((half_span - cx - aero.prop_radius_m, half_span - cx + aero.prop_radius_m),
+                              (-half_span - cx - aero.prop_radius_m, -half_span - cx + aero.prop_radius_m))
         disc_area_m2 = math.pi * aero.prop_radius_m ** 2
-        # κ·Cd·w·q per metre of exposed span, per newton of total thrust (q = f/A of each rotor, f = Σf/4)
-        self._downwash_k = aero.downwash_exposure * aero.drag_coefficient * aero.arm_width_m / (4.0 * disc_area_m2)
+        # κ·Cd·q per square metre facing the wake, per newton of total thrust (q = f/A of each rotor, f = Σf/4)
+        self._downwash_pa_per_n = aero.downwash_exposure * aero.drag_coefficient / (4.0 * disc_area_m2)
         self._stand_tops = tuple((obj.support_height_m, obj.centre_enu_m[0], obj.centre_enu_m[1])
                                  for obj in scene.objects if obj.support == "stand")
-        self._servo_compliance = truth.servo_compliance_rad_per_nm
+        self._servo_compliance_rad_per_nm = truth.servo_compliance_rad_per_nm
         self._servo_half_backlash_rad = 0.5 * truth.servo_backlash_rad
 
         # ground: the vehicle's totals shared by the feet
@@ -482,8 +486,10 @@ class Plant:
 
     def _ground_effect_gains(self, ops, z, rot):
         """Each rotor's thrust gain over the surface below it (Cheeseman & Bennett 1955, SRC):
-        1 / (1 − (R / 4d)²), d the rotor's height above the floor or, over it, a stand's top;
-        d is held at ≥ R/2 (gain ≤ 4/3), below which the formula is not meant to hold."""
+        1 / (1 − (R / 4d)²), d the rotor's height above the floor, held at ≥ R/2 (gain ≤ 4/3),
+        below which the formula is not meant to hold. A stand's top, smaller than a disc, adds
+        its own gain over the share of the disc's width it lies under (ASM: linear in the overlap
+        of the disc's and the top's spans, so the thrust changes smoothly across its edge)."""
         aero = self.cfg.sim.aero
         radius = aero.prop_radius_m
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
@@ -492,12 +498,14 @@ class Plant:
         x, y = self._q[0], self._q[1]
         for rx, ry in self._rotor_xy_m:
             height = z + r20 * rx + r21 * ry + r22 * hz
+            gain = _cheeseman_bennett(ops, radius, height)
             for top_z, cx, cy in self._stand_tops:
                 px, py = x + r00 * rx + r01 * ry + r02 * hz, y + r10 * rx + r11 * ry + r12 * hz
-                over = (px - cx) ** 2 + (py - cy) ** 2 < aero.stand_top_radius_m ** 2
-                height = ops.where(over, height - top_z, height)
-            ratio = radius / (4.0 * ops.maximum(height, 0.5 * radius))
-            gains.append(1.0 / (1.0 - ratio * ratio))
+                distance = ops.sqrt((px - cx) ** 2 + (py - cy) ** 2)
+                overlap = ops.clip((radius + aero.stand_top_radius_m - distance) / (2.0 * radius), 0.0, 1.0)
+                if ops.any(overlap > 0.0):
+                    gain = gain + overlap * ops.pos(_cheeseman_bennett(ops, radius, height - top_z) - gain)
+            gains.append(gain)
         return gains
 
     def _aero(self, ops, trig, rot, rotor_thrust_n):
@@ -507,10 +515,13 @@ class Plant:
         * bluff-body drag −½ρ·CdA·|v|·v (world) and the rotors' induced drag −c·(Σf/g)·v in
           the rotor plane (body x, y) — both grow with speed;
         * downwash: the fully developed wake of a rotor carries the dynamic pressure q = f/A
-          (momentum theory, SRC: v_wake = 2v_i, v_i² = f/(2ρA)); a link takes
-          κ·q·Cd·w per metre of its horizontal span that lies under the discs (body |x| within
-          the rotors' a ± R), downward in the body, at that span's middle — it grows with the arm
-          angle (none when the arm hangs straight down, most when it is level) and with thrust.
+          (momentum theory, SRC: v_wake = 2v_i, v_i² = f/(2ρA)). The arm hangs in the body's
+          x–z plane, between the discs (they span |y| from a − R), where the four wakes' edges
+          meet: a link takes κ·q·Cd·w (κ the exposure, ASM) per metre of its horizontal span that
+          lies within the rotors' x-span (a ± R, front and rear), downward in the body, at that
+          span's middle, and a held cylinder (its axis along link 2) κ·q·Cd·D per metre of its
+          own. It grows with the arm's angle (none when the arm hangs straight down, most when it
+          is level) and with thrust.
         """
         aero = self.cfg.sim.aero
         dq = self._dq
@@ -528,16 +539,16 @@ class Plant:
         sx, sz = p.shoulder_offset_m[0], p.shoulder_offset_m[2]
         elbow = (sx - p.link1_length_m * s1, sz - p.link1_length_m * c1)
         tip = (elbow[0] - p.link2_length_m * s12, elbow[1] - p.link2_length_m * c12)
-        pressure = self._downwash_k * rotor_thrust_n  # κ·Cd·w·q per metre of exposed span
+        pressure_pa = self._downwash_pa_per_n * rotor_thrust_n  # κ·Cd·q
         f1, m1 = self._exposed_span(ops, (sx, sz), elbow)
         f2, m2 = self._exposed_span(ops, elbow, tip)
-        down1, down2 = pressure * f1, pressure * f2
+        down1, down2 = pressure_pa * aero.arm_width_m * f1, pressure_pa * aero.arm_width_m * f2
         down_p = 0.0
-        if self._any_held and aero.arm_width_m > 0.0:
-            # a held cylinder lies along body y: its diameter spans body x, its length faces the wake
-            half = 0.5 * self._held_diameter_m
-            exposed, _ = self._exposed_span(ops, (tip[0] - half, tip[1]), (tip[0] + half, tip[1]))
-            down_p = pressure * exposed * (self._held_length_m / aero.arm_width_m)
+        if self._any_held:
+            # the held cylinder along link 2, centred on the band: its length spans body x
+            half_x, half_z = 0.5 * self._held_length_m * s12, 0.5 * self._held_length_m * c12
+            exposed, _ = self._exposed_span(ops, (tip[0] + half_x, tip[1] + half_z), (tip[0] - half_x, tip[1] - half_z))
+            down_p = pressure_pa * self._held_diameter_m * exposed
         # a downward body force F at (px, 0, pz): body torque y = px·F; joint torques from the
         # joint to the point (d_x, d_z): τ = d_x·F (the _tip_wrench formula with f = (0, 0, −F))
         p1x = sx + m1 * (elbow[0] - sx)
@@ -550,13 +561,13 @@ class Plant:
         return world, body
 
     def _exposed_span(self, ops, start, end):
-        """The horizontal span (m) of the segment start → end (body x, z) under the rotor discs
-        (body |x| within [a − R, a + R]), and where its middle lies along the segment (0..1)."""
-        lo, hi = self._wake_band_m
+        """The horizontal span (m) of the segment start → end (body x, z) within the rotors'
+        x-span (front and rear), and where its middle lies along the segment (0..1)."""
+        (lo, hi), (rear_lo, rear_hi) = self._wake_bands_m
         x0, x1 = start[0], end[0]
         left, right = ops.minimum(x0, x1), ops.maximum(x0, x1)
         front_lo, front_hi = ops.maximum(left, lo), ops.minimum(right, hi)
-        back_lo, back_hi = ops.maximum(left, -hi), ops.minimum(right, -lo)
+        back_lo, back_hi = ops.maximum(left, rear_lo), ops.minimum(right, rear_hi)
         front, back = ops.pos(front_hi - front_lo), ops.pos(back_hi - back_lo)
         span = front + back
         middle_x = (front * (front_lo + front_hi) + back * (back_lo + back_hi)) / (2.0 * ops.maximum(span, 1e-9))
@@ -633,9 +644,9 @@ class Plant:
         """Where each servo's output shaft (its encoder) is: the link plus the flex of the horn and
         bracket under the last step's motor torque, plus half the backlash taken up in the torque's
         direction (a smooth sign, ``BACKLASH_TORQUE_NM`` wide). Both lie outside the servo's loop."""
-        if not (self._servo_compliance or self._servo_half_backlash_rad):
+        if not (self._servo_compliance_rad_per_nm or self._servo_half_backlash_rad):
             return link_angles
-        return tuple(alpha + self._servo_compliance * motor
+        return tuple(alpha + self._servo_compliance_rad_per_nm * motor
                      + self._servo_half_backlash_rad * ops.tanh(motor / BACKLASH_TORQUE_NM)
                      for alpha, motor in zip(link_angles, self._joint_motor_nm))
 
@@ -964,6 +975,16 @@ class Plant:
         return self._columns(self._thrust)
 
     @property
+    def frame_centre_enu_m(self) -> np.ndarray:
+        """Where the airframe's centre (the rotors' centre, where a lab puts the mocap rigid body's
+        pivot [ASM]) is: the base COM moved by the truth's COM offset."""
+        offset = self.truth.com_offset_m
+        if not any(offset):
+            return self.pos_enu_m
+        rot = euler_zyx_to_rotmat(self._columns(self._q[3:6]))
+        return self.pos_enu_m - np.einsum("...ij,j->...i", rot, np.asarray(offset))
+
+    @property
     def servo_angle_rad(self) -> np.ndarray:
         """(..., 2) where the servos' output shafts are (what their encoders read); the links are ``chi[..., 6:8]``."""
         return self._columns(self._servo_angles(self._ops, self._q[6:8]))
@@ -986,6 +1007,11 @@ class Plant:
     def objects_present(self) -> np.ndarray:
         """(n_objects, ...) whether each scene object is still in the world, per trial."""
         return np.array(self._present)
+
+
+def _cheeseman_bennett(ops, radius_m, height_m):
+    ratio = radius_m / (4.0 * ops.maximum(height_m, 0.5 * radius_m))
+    return 1.0 / (1.0 - ratio * ratio)
 
 
 def _masked(contact: BandContact, present) -> BandContact:

@@ -135,10 +135,8 @@ class ImuSensor:
         self.period_s = 1.0 / cfg.rate_hz
         self.gyro_bias_flu_rad_s = rng.normal(0.0, cfg.gyro_bias_rad_s, 3) if enabled else np.zeros(3)
         self.accel_bias_flu_m_s2 = rng.normal(0.0, cfg.accel_bias_m_s2, 3) if enabled else np.zeros(3)
-        rotvec = require_finite_array("misalignment_rad", misalignment_rad)
-        angle = float(np.linalg.norm(rotvec))
-        mount = np.r_[math.cos(0.5 * angle), rotvec * (math.sin(0.5 * angle) / angle if angle else 0.0)]
-        self._body_to_sensor = frames.quat_to_rotmat(mount).T
+        mount = frames.quat_from_rotation_vector(require_finite_array("misalignment_rad", misalignment_rad))
+        self._body_to_sensor = frames.quat_to_rotmat(mount).T  # a body vector in the sensor's axes
         directions = rng.normal(size=(2, 4, 3)) if enabled else np.ones((2, 4, 3))
         self._vibration_axes = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
         self._rotor_phase_rad = rng.uniform(0.0, 2.0 * math.pi, 4) if enabled else np.zeros(4)

@@ -89,7 +89,7 @@ class TruthVehicle:
             "link1_mass_rel": v.link1.mass_kg / nominal.link1.mass_kg - 1.0 if nominal.link1.mass_kg else 0.0,
             "link2_mass_rel": v.link2.mass_kg / nominal.link2.mass_kg - 1.0 if nominal.link2.mass_kg else 0.0,
             "body_inertia_rel_max": float(np.max(np.abs(inertia_true / np.array(nominal.body.inertia_kgm2) - 1.0))),
-            "com_offset_m": float(np.linalg.norm(self.com_offset_m)),
+            "com_offset_norm_m": float(np.linalg.norm(self.com_offset_m)),
             "rotor_thrust_spread_rel": float(np.ptp(self.rotor_thrust_scale)),
             # the configured MPC_THR_HOVER against what this vehicle needs
             "hover_thrust_rel": hover_true / nominal.control.hover_thrust_norm - 1.0,

@@ -313,7 +313,7 @@ class SimWorld:
         self._step_index = 0
         # what the joints were last told (the plant starts holding its initial angles)
         self.joint_goal: tuple[JointMode, np.ndarray] = (JointMode.POSITION, np.array(scene.start_alpha_rad, dtype=float))
-        self.mocap_sensor.record(0.0, self.plant.pos_enu_m, self.plant.q_wxyz)
+        self.mocap_sensor.record(0.0, self.plant.frame_centre_enu_m, self.plant.q_wxyz)
 
     @property
     def t_s(self) -> float:
@@ -327,11 +327,11 @@ class SimWorld:
                 plant.set_motor_outputs(self.commander.rotor_commands(AUTOPILOT_DIVIDER * self.physics_dt_s))
             crossing = plant.t_s + 1.5 * self.physics_dt_s >= self.mocap_sensor.next_capture_s
             if crossing:  # the sensor interpolates between the records around each capture instant
-                self.mocap_sensor.record(plant.t_s, plant.pos_enu_m, plant.q_wxyz)
+                self.mocap_sensor.record(plant.t_s, plant.frame_centre_enu_m, plant.q_wxyz)
             plant.step()
             self._step_index += 1
             if crossing:
-                self.mocap_sensor.record(plant.t_s, plant.pos_enu_m, plant.q_wxyz)
+                self.mocap_sensor.record(plant.t_s, plant.frame_centre_enu_m, plant.q_wxyz)
             self.commander.receive(plant.t_s)
             if plant.t_s + 1e-12 >= self._next_imu_s:
                 self._imu = self.imu_sensor.sample(plant.t_s, plant.omega_flu_rad_s, plant.specific_force_flu_m_s2,

@@ -71,7 +71,7 @@ Departures from the printed law: each explicit, switchable and tested
    only ψ's row changes, and only in ``tau`` (the autopilot closes φ, θ, ψ). The adaptation
    (eq. 10) is untouched; only constant nominal figures enter, the same knowledge as the weight
    feed-forward's m̂. ``attitude_gain_units = "inertia"`` gives the attitude rows D = M̂_jj as
-   well (the previous rule).
+   well, for comparison.
 
 Departure 4 is the hover thrust estimated in flight (companion/control/hover_thrust.py).
 

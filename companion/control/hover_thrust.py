@@ -12,8 +12,10 @@ that estimator, for the companion's own thrust conversion:
 * state: the hover thrust h (normalised), a random walk with process noise ``HTE_HT_NOISE``
   (SRC: PX4 default 0.0036 /s), initial uncertainty ``HTE_HT_ERR_INIT`` (SRC: 0.1);
 * measurement: the vertical specific force the IMU reads, f_up = (R·f_imu)_z, against the model
-  f_up = g · T_z / h, T_z the vertical part of the collective sent on the previous tick (so
-  the measurement is exact in climbs and descents too, not only at hover);
+  f_up = g · T_z / h, T_z the vertical part of the collective the rotors deliver (what was sent,
+  through the nominal rotor lag), so climbs and descents inform it too, not only hovers; what the
+  model leaves out (drag, ground effect, the wake on the arm) is learnt as hover thrust, as PX4's
+  estimator learns it;
 * innovation gate ``HTE_ACC_GATE`` (SRC: 3 standard deviations); measurement noise fixed at
   ``ACCEL_NOISE_M_S2`` (ASM: the rotors' vibration in a 200 Hz IMU sample; PX4 adapts it);
 * fused only in the air, and bounded to ± ``MAX_RELATIVE_ERROR`` of the configured value (ASM):

@@ -55,11 +55,22 @@ def test_a_mission_that_is_not_utf8_or_a_directory(in_tmp, capsys):
     (["run", "pick-and-place", "--backend", "sim", "--mavlink", "udp://:14540"], "--mavlink"),
     (["doctor", "--natnet", "host:1:2:3"], "--natnet"),
     (["logs", "--lines", "0"], "--lines = 0"),
+    (["run", "pick-and-place", "--truth", "no-such-truth.toml"], "no-such-truth.toml"),
+    (["compare", "pick-and-place", "--truth", ""], "--truth"),
+    (["run", "pick-and-place", "--backend", "hardware", "--truth", "nominal"], "--truth = 'nominal'"),
 ])
 def test_every_flag_is_checked_on_every_backend(in_tmp, capsys, argv, field):
     line = one_error_line(capsys, main(argv), 2)
     assert field in line
     assert not (in_tmp / "runs").exists()  # refused before a run directory was made
+
+
+def test_a_truth_file_with_a_bad_figure_is_one_line_before_anything_flies(in_tmp, capsys):
+    bad = in_tmp / "truth.toml"
+    bad.write_text("body_mass_kg = -1.0\n")
+    line = one_error_line(capsys, main(["run", "pick-and-place", "--backend", "sim", "--truth", str(bad)]), 2)
+    assert "body_mass_kg = -1.0" in line and "[0.1, 50]" in line
+    assert not (in_tmp / "runs").exists()
 
 
 def test_output_paths_are_checked_before_anything_flies(in_tmp, capsys):

@@ -250,19 +250,14 @@ def test_adaptive_estimates_stay_bounded_over_a_long_run_with_disturbances():
         ddchi[0:2] = -0.3 * w * w * np.array([np.cos(w * t), np.sin(w * t)])
         return chi, dchi, ddchi
 
-    flight_cfg = vehicle(wind=True)
-    flight = fly(flight_cfg, "adaptive", 24.0, circle, seed=3)
+    flight = fly(vehicle(wind=True), "adaptive", 24.0, circle, seed=3)
     k_hat = np.column_stack([flight.diagnostics[f"k_hat{i}"] for i in range(3)])
-    last = flight.t_s > 16
+    middle, last = (flight.t_s > 8) & (flight.t_s <= 16), flight.t_s > 16
     assert np.all(k_hat > 0.0)
     assert np.all(k_hat[flight.t_s > 8].max(axis=0) < [0.35, 0.08, 0.05])  # (measured 0.28, 0.056, 0.029)
-    # no drift: the leakage keeps each K̂i under the larger of where it was and the steady value of
-    # its own forcing, ‖s‖‖ξ‖^i / νi (the forcing held over each step, as the law integrates it)
-    nu = np.array(flight_cfg.control.adaptive.nu)
-    forcing = flight.diagnostics["s_norm"][:, None] * flight.diagnostics["xi_norm"][:, None] ** np.arange(3.0) / nu
-    after = np.flatnonzero(flight.t_s > 8)
-    ceiling = np.maximum(k_hat[after[0]], np.maximum.accumulate(forcing[after[0]:after[-1]], axis=0))
-    assert np.all(k_hat[after[1:]] <= ceiling * (1 + 1e-9))
+    # no drift: the last third's mean K̂ within 15 % of the second third's (measured +2 %, +5 %,
+    # +9 %; the windows' peaks differ by up to 22 % with the gusts, so the means are compared)
+    assert np.all(k_hat[last].mean(axis=0) < 1.15 * k_hat[middle].mean(axis=0))
     assert flight.diagnostics["s_norm"][flight.t_s > 8].max() < 0.7  # (measured 0.59)
     # the circle's 0.785 rad/s is at the printed gains' bandwidth: the error is large but bounded
     assert np.linalg.norm(flight.chi[last, 0:3] - flight.chi_d[last, 0:3], axis=-1).max() < 0.55

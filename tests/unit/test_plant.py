@@ -206,6 +206,20 @@ def test_servo_flex_and_backlash_lie_outside_the_encoder():
     assert abs(plant.chi[6] - plant.servo_angle_rad[0]) > math.radians(0.3)
 
 
+def test_a_forward_centre_of_mass_pitches_the_nose_down_under_equal_thrusts():
+    import dataclasses
+    from sim.truth import nominal_truth
+
+    offset = 0.01
+    truth = dataclasses.replace(nominal_truth(CALM), com_offset_m=(offset, 0.0, 0.0))
+    plant = Plant(CALM, AIR, truth=truth)
+    plant.set_rotor_thrust_cmd(np.full(4, WEIGHT_N / 4))
+    plant.step(1)
+    # the rotors' centre lies 1 cm behind the COM: τy = 4 · f · 1 cm, θ > 0 is nose down
+    assert plant.ddchi[4] > 0.0 and abs(plant.ddchi[3]) < 1e-9
+    np.testing.assert_allclose(plant.frame_centre_enu_m, plant.pos_enu_m - [offset, 0.0, 0.0], atol=1e-6)
+
+
 def test_a_rotor_of_the_truth_vehicle_gives_its_own_thrust_per_command():
     from sim.truth import randomized_truth
 

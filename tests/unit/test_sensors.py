@@ -210,18 +210,14 @@ QUIET_IMU = with_changes(IMU, gyro_noise_rad_s=0.0, gyro_bias_rad_s=0.0, accel_n
 
 
 def test_a_misaligned_imu_reads_the_body_rates_in_its_own_axes():
-    tilt = np.array([0.01, -0.02, 0.005])
+    """A sensor mounted rolled by +θ about body x sees a level vehicle's gravity lean toward its
+    own +y: (0, g sin θ, g cos θ); a yaw rate about body z appears partly about its −y."""
+    theta = 0.02
     imu = ImuSensor(with_changes(QUIET_IMU, vibration_accel_m_s2_per_n=0.0, vibration_gyro_rad_s_per_n=0.0), rng(),
-                    misalignment_rad=tilt)
-    gyro, accel = np.array([0.3, -0.1, 0.2]), np.array([0.0, 0.0, 9.81])
-    s = imu.sample(0.0, gyro, accel, rotor_thrust_n=np.full(4, 7.0))
-    mount = frames.quat_to_rotmat(np.r_[math.cos(np.linalg.norm(tilt) / 2),
-                                        tilt / np.linalg.norm(tilt) * math.sin(np.linalg.norm(tilt) / 2)])
-    np.testing.assert_allclose(s.gyro_flu_rad_s, mount.T @ gyro, atol=1e-12)
-    np.testing.assert_allclose(s.accel_flu_m_s2, mount.T @ accel, atol=1e-12)
-    # the gravity vector leans by the mounting error: what a level vehicle's IMU would report
-    assert math.degrees(math.acos(s.accel_flu_m_s2[2] / 9.81)) == pytest.approx(
-        math.degrees(math.hypot(tilt[0], tilt[1])), rel=1e-3)
+                    misalignment_rad=(theta, 0.0, 0.0))
+    s = imu.sample(0.0, np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 9.81]), rotor_thrust_n=np.full(4, 7.0))
+    np.testing.assert_allclose(s.accel_flu_m_s2, [0.0, 9.81 * math.sin(theta), 9.81 * math.cos(theta)], atol=1e-12)
+    np.testing.assert_allclose(s.gyro_flu_rad_s, [0.0, math.sin(theta), math.cos(theta)], atol=1e-12)
 
 
 def test_rotor_vibration_grows_with_thrust_and_is_averaged_over_each_sample():
