@@ -76,6 +76,8 @@ from companion.config import VehicleConfig
 from companion.frames import GRAVITY_M_S2
 from companion.types import ActuatorSetpoint, AttitudeSetpoint
 
+from ._ops import ArrayOps, FloatOps
+
 
 # --- parameters -----------------------------------------------------------------------------------
 # mc_att_control_params.c
@@ -114,55 +116,6 @@ MIX_LOW_CLIP = 0.005  # SRC: an output below −0.99 on PX4's −1..1 scale satu
 _EPS = 1e-6
 
 
-# --- one code path for floats and arrays -------------------------------------------------------
-
-class _FloatOps:
-    sqrt, sin, cos, acos, asin = (staticmethod(f) for f in (math.sqrt, math.sin, math.cos, math.acos, math.asin))
-    minimum, maximum = staticmethod(min), staticmethod(max)
-
-    @staticmethod
-    def clip(x, lo, hi):
-        return lo if x < lo else (hi if x > hi else x)
-
-    @staticmethod
-    def where(condition, a, b):
-        return a if condition else b
-
-    @staticmethod
-    def full(value, shape):
-        return float(value)
-
-    @staticmethod
-    def components(value, shape, width: int) -> list:
-        return np.asarray(value, dtype=float).reshape(width).tolist()
-
-    @staticmethod
-    def stack(shape, *components) -> np.ndarray:
-        return np.array(components)
-
-
-class _ArrayOps:
-    sqrt, sin, cos, acos, asin = (staticmethod(f) for f in (np.sqrt, np.sin, np.cos, np.arccos, np.arcsin))
-    minimum, maximum, where = staticmethod(np.minimum), staticmethod(np.maximum), staticmethod(np.where)
-
-    @staticmethod
-    def clip(x, lo, hi):
-        return np.minimum(np.maximum(x, lo), hi)
-
-    @staticmethod
-    def full(value, shape):
-        return np.full(shape, float(value))
-
-    @staticmethod
-    def components(value, shape, width: int) -> list:
-        arr = np.broadcast_to(np.asarray(value, dtype=float), shape + (width,))
-        return [arr[..., k] for k in range(width)]
-
-    @staticmethod
-    def stack(shape, *components) -> np.ndarray:
-        return frames.stack_components(shape, *components)
-
-
 # Hamilton products and the body z axis on components (w, x, y, z): the 250 Hz loop runs on floats
 # for one trial; frames.quat_multiply is the same product on arrays.
 def _qmul(a, b):
@@ -190,7 +143,7 @@ class Px4StandIn:
 
     def __init__(self, cfg: VehicleConfig, batch_shape: tuple[int, ...] = (), params: Mapping[str, float] | None = None):
         self.batch_shape = tuple(batch_shape)
-        self._ops = _ArrayOps if self.batch_shape else _FloatOps
+        self._ops = ArrayOps if self.batch_shape else FloatOps
         self._params = params if params is not None else {"MPC_THR_HOVER": cfg.control.hover_thrust_norm}
         self._att_gain = (MC_ATT_P[0], MC_ATT_P[1], MC_ATT_P[2] / MC_YAW_WEIGHT)
         self._rate_p = tuple(k * g for k, g in zip(MC_RATE_K, MC_RATE_P))

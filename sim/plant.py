@@ -96,6 +96,7 @@ from companion.model import ModelParams, UamModel
 from companion.types import JointMode
 from companion.validation import finite_float, finite_vector, require_finite_array
 
+from ._ops import ArrayOps, FloatOps
 from .gripper import BandContact, BandState, GripperModel, SceneObject, SpoolModel, band_contact
 from .truth import TruthVehicle, nominal_truth
 
@@ -154,64 +155,6 @@ def cylinder_inertia_link2_kgm2(obj: SceneObject) -> tuple[float, float, float]:
     return across, across, 0.5 * m * r * r
 
 
-# --- one code path for floats and arrays ---------------------------------------------------------
-
-class _FloatOps:
-    sin, cos, sqrt, tanh = staticmethod(math.sin), staticmethod(math.cos), staticmethod(math.sqrt), staticmethod(math.tanh)
-
-    @staticmethod
-    def pos(x):
-        return x if x > 0.0 else 0.0
-
-    @staticmethod
-    def clip(x, lo, hi):
-        return lo if x < lo else (hi if x > hi else x)
-
-    minimum, maximum = staticmethod(min), staticmethod(max)
-
-    @staticmethod
-    def where(condition, a, b):
-        return a if condition else b
-
-    @staticmethod
-    def max3(a, b, c):
-        return max(a, b, c)
-
-    @staticmethod
-    def any(x) -> bool:
-        return bool(x)
-
-    @staticmethod
-    def full(value, shape):
-        return float(value)
-
-
-class _ArrayOps:
-    sin, cos, sqrt, tanh = staticmethod(np.sin), staticmethod(np.cos), staticmethod(np.sqrt), staticmethod(np.tanh)
-
-    @staticmethod
-    def pos(x):
-        return np.maximum(x, 0.0)
-
-    @staticmethod
-    def clip(x, lo, hi):
-        return np.minimum(np.maximum(x, lo), hi)
-
-    minimum, maximum, where = staticmethod(np.minimum), staticmethod(np.maximum), staticmethod(np.where)
-
-    @staticmethod
-    def max3(a, b, c):
-        return np.maximum(np.maximum(a, b), c)
-
-    @staticmethod
-    def any(x) -> bool:
-        return bool(np.any(x))
-
-    @staticmethod
-    def full(value, shape):
-        return np.full(shape, float(value))
-
-
 def _finite(name: str, value, shape: tuple[int, ...], width: int):
     """Validated command columns: ``width`` floats (one trial) or arrays of the batch shape."""
     arr = require_finite_array(name, value)
@@ -235,7 +178,7 @@ class Plant:
         self.scene = scene
         self.batch_shape = tuple(int(n) for n in batch_shape)
         shape = self.batch_shape
-        self._ops = _ArrayOps if shape else _FloatOps
+        self._ops = ArrayOps if shape else FloatOps
         ops = self._ops
         self.dt_s = 1.0 / cfg.sim.physics_rate_hz
         self._step_count = 0
