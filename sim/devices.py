@@ -188,7 +188,7 @@ class SimArm:
     async def close(self) -> None:
         if self._running:
             # like the driver: hold the present position rather than go limp in the air
-            self._world.set_joint_goal(JointMode.POSITION, self._world.plant.chi[6:8].copy())
+            self._world.set_joint_goal(JointMode.POSITION, self._world.plant.servo_angle_rad)
         self._running = False
 
     def submit(self, command: JointCommand) -> None:
