@@ -206,6 +206,7 @@ class Plant:
         self._aero_on = aero.enabled and cfg.sim.disturbances_enabled
         self._ground_effect = self._aero_on and aero.ground_effect
         self._rotor_plane_z_m = aero.rotor_plane_height_m - cz
+        self._rotor_reach_m = max(math.hypot(rx, ry) for rx, ry in self._rotor_xy_m) + abs(self._rotor_plane_z_m)
         # the rotors' x-span, front and rear, from the true COM (where the arm's geometry is taken)
         self._wake_bands_m = ((half_span - cx - aero.prop_radius_m, half_span - cx + aero.prop_radius_m),
                               (-half_span - cx - aero.prop_radius_m, -half_span - cx + aero.prop_radius_m))
@@ -439,10 +440,13 @@ class Plant:
         hz = self._rotor_plane_z_m
         gains = []
         x, y = self._q[0], self._q[1]
+        reach = self._rotor_reach_m + radius + aero.stand_top_radius_m
+        stands = [stand for stand in self._stand_tops
+                  if ops.any((x - stand[1]) ** 2 + (y - stand[2]) ** 2 < reach * reach)]
         for rx, ry in self._rotor_xy_m:
             height = z + r20 * rx + r21 * ry + r22 * hz
             gain = _cheeseman_bennett(ops, radius, height)
-            for top_z, cx, cy in self._stand_tops:
+            for top_z, cx, cy in stands:
                 px, py = x + r00 * rx + r01 * ry + r02 * hz, y + r10 * rx + r11 * ry + r12 * hz
                 distance = ops.sqrt((px - cx) ** 2 + (py - cy) ** 2)
                 overlap = ops.clip((radius + aero.stand_top_radius_m - distance) / (2.0 * radius), 0.0, 1.0)
