@@ -147,7 +147,7 @@ from sim.emulated import GIL_SWITCH_INTERVAL_S, EmulatedVehicle
 from sim.emulators import dynamixel as dxl
 from sim.emulators import natnet as motive
 from sim.emulators.px4 import PHYSICS_CHUNK_S
-from sim.world import AUTOPILOT_DIVIDER
+from sim.world import AUTOPILOT_DIVIDER, MAVLINK_DELAY_S
 
 ROOT = Path(__file__).resolve().parents[1]
 TEST_HOST_VEHICLE = ROOT / "tests" / "data" / "emulated-vehicle.toml"
@@ -917,7 +917,8 @@ def _sigkill(run: Run, attempt: int) -> Result:
         last = list(host.px4.setpoints)[-1]
         taken = next((c for c in list(host.px4.mode_history)
                       if c.t_world_s > last.t_world_s and c.mode in (FlightMode.HOLD, FlightMode.LAND)), None)
-        decision_s = AUTOPILOT_DIVIDER * host.vehicle.world.physics_dt_s + PHYSICS_CHUNK_S
+        # PX4 counts COM_OF_LOSS_T from the last setpoint it received: the link's delay later
+        decision_s = MAVLINK_DELAY_S + AUTOPILOT_DIVIDER * host.vehicle.world.physics_dt_s + PHYSICS_CHUNK_S
     after = taken.t_world_s - last.t_world_s if taken is not None else math.inf
     passed = after <= loss_s + decision_s
     return Result(passed, f"{taken.mode.value.upper() if taken else 'no failsafe'} {after:.3f} s after the last setpoint "
