@@ -188,8 +188,7 @@ def parse_spec(text: str) -> tuple[VehicleConfig, Scene, int, TruthVehicle | Non
     cfg = parse_vehicle(data["vehicle"], "emulator spec")
     truth = data.get("truth")
     if truth is not None:
-        truth = dataclasses.replace(truth_from_table(cfg, truth["params"], "emulator spec truth"),
-                                    kind=truth["kind"], seed=truth["seed"])
+        truth = truth_from_table(cfg, truth["params"], "emulator spec truth", kind=truth["kind"], seed=truth["seed"])
     return cfg, scene, int(data["seed"]), truth
 
 

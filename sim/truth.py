@@ -121,29 +121,28 @@ def randomized_truth(cfg: VehicleConfig, seed: int) -> TruthVehicle:
     def within(bounds) -> float:
         return float(rng.uniform(bounds[0], bounds[1]))
 
-    com = tuple(float(v) for v in rng.uniform(-tol.com_offset_m, tol.com_offset_m, 3))
+    com = [float(v) for v in rng.uniform(-tol.com_offset_m, tol.com_offset_m, 3)]
     mount = rng.uniform(-tol.arm_mount_offset_m, tol.arm_mount_offset_m, 2)
     sx, sy, sz = cfg.body.shoulder_offset_m
     # the shoulder as the plant needs it: from the true COM (the model keeps the arm's plane
     # through the COM, so a sideways COM offset acts through the rotors and feet only)
-    shoulder = (sx + float(mount[0]) - com[0], sy, sz + float(mount[1]) - com[2])
-    body = with_changes(cfg.body, mass_kg=rel(cfg.body.mass_kg, tol.body_mass_rel),
-                        inertia_kgm2=rels(cfg.body.inertia_kgm2, tol.inertia_rel), shoulder_offset_m=shoulder)
-    links = {}
+    table: dict[str, Any] = {
+        "com_offset_m": com, "shoulder_offset_m": [sx + float(mount[0]) - com[0], sy, sz + float(mount[1]) - com[2]],
+        "body_mass_kg": rel(cfg.body.mass_kg, tol.body_mass_rel),
+        "body_inertia_kgm2": rels(cfg.body.inertia_kgm2, tol.inertia_rel)}
     for name in ("link1", "link2"):
         link = getattr(cfg, name)
-        links[name] = with_changes(link, mass_kg=rel(link.mass_kg, tol.link_mass_rel),
-                                   com_m=min(rel(link.com_m, tol.link_com_rel), link.length_m),
-                                   inertia_kgm2=rels(link.inertia_kgm2, tol.inertia_rel))
+        table[f"{name}_mass_kg"] = rel(link.mass_kg, tol.link_mass_rel)
+        table[f"{name}_com_m"] = min(rel(link.com_m, tol.link_com_rel), link.length_m)
+        table[f"{name}_inertia_kgm2"] = rels(link.inertia_kgm2, tol.inertia_rel)
     common = 1.0 + rng.uniform(-tol.hover_thrust_rel, tol.hover_thrust_rel)
-    thrust_scale = tuple(float(common * (1.0 + rng.uniform(-tol.rotor_thrust_rel, tol.rotor_thrust_rel))) for _ in range(4))
-    time_constants = tuple(within(tol.rotor_time_constant_s) for _ in range(4))
-    misalignment = tuple(float(v) for v in rng.uniform(-tol.imu_misalignment_rad, tol.imu_misalignment_rad, 3))
-    vehicle = with_changes(cfg, body=body, **links)
-    return TruthVehicle(kind="randomized", seed=int(seed), vehicle=vehicle, com_offset_m=com,
-                        rotor_thrust_scale=thrust_scale, rotor_time_constant_s=time_constants,
-                        imu_misalignment_rad=misalignment, servo_backlash_rad=within(tol.servo_backlash_rad),
-                        servo_compliance_rad_per_nm=within(tol.servo_compliance_rad_per_nm))
+    table["rotor_thrust_scale"] = [float(common * (1.0 + rng.uniform(-tol.rotor_thrust_rel, tol.rotor_thrust_rel)))
+                                   for _ in range(4)]
+    table["rotor_time_constant_s"] = [within(tol.rotor_time_constant_s) for _ in range(4)]
+    table["imu_misalignment_rad"] = [float(v) for v in rng.uniform(-tol.imu_misalignment_rad, tol.imu_misalignment_rad, 3)]
+    table["servo_backlash_rad"] = within(tol.servo_backlash_rad)
+    table["servo_compliance_rad_per_nm"] = within(tol.servo_compliance_rad_per_nm)
+    return truth_from_table(cfg, table, "randomized truth", kind="randomized", seed=int(seed))
 
 
 _VECTOR_KEYS = {"body_inertia_kgm2": (3, 1e-5, 10.0), "shoulder_offset_m": (3, -1.0, 1.0), "com_offset_m": (3, -0.2, 0.2),
@@ -155,8 +154,10 @@ _SCALAR_KEYS = {"body_mass_kg": (0.1, 50.0), "link1_mass_kg": (0.0, 5.0), "link1
                 "servo_compliance_rad_per_nm": (0.0, 1.0)}
 
 
-def truth_from_table(cfg: VehicleConfig, table: Mapping[str, Any], source: str = "<table>") -> TruthVehicle:
-    """The true vehicle a table of figures names (:meth:`TruthVehicle.params`' keys); the rest nominal."""
+def truth_from_table(cfg: VehicleConfig, table: Mapping[str, Any], source: str = "<table>", kind: str = "file",
+                     seed: int | None = None) -> TruthVehicle:
+    """The true vehicle a table of figures names (:meth:`TruthVehicle.params`' keys), the rest
+    nominal; every figure checked against its limit, whoever wrote the table."""
     unknown = sorted(set(table) - set(_VECTOR_KEYS) - set(_SCALAR_KEYS))
     if unknown:
         raise ConfigError(f"{source}: {unknown[0]}: unknown truth key (allowed: "
@@ -178,7 +179,7 @@ def truth_from_table(cfg: VehicleConfig, table: Mapping[str, Any], source: str =
                         shoulder_offset_m=tuple(values["shoulder_offset_m"]))
     links = {link: with_changes(getattr(cfg, link), mass_kg=values[f"{link}_mass_kg"], com_m=values[f"{link}_com_m"],
                                 inertia_kgm2=tuple(values[f"{link}_inertia_kgm2"])) for link in ("link1", "link2")}
-    return TruthVehicle(kind="file", seed=None, vehicle=with_changes(cfg, body=body, **links),
+    return TruthVehicle(kind=kind, seed=seed, vehicle=with_changes(cfg, body=body, **links),
                         com_offset_m=tuple(values["com_offset_m"]), rotor_thrust_scale=tuple(values["rotor_thrust_scale"]),
                         rotor_time_constant_s=tuple(values["rotor_time_constant_s"]),
                         imu_misalignment_rad=tuple(values["imu_misalignment_rad"]),
