@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from companion.config import load_vehicle, with_changes
-from companion.control import CONTROLLERS, make_controller
+from companion.core.control import CONTROLLERS, make_controller
 
 DT_S = 0.005
 BATCH = 1000

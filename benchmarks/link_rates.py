@@ -32,7 +32,7 @@ import numpy as np
 
 from companion import frames
 from companion.config import load_vehicle, with_changes
-from companion.loop import WallClock
+from companion.runtime.loop import WallClock
 from companion.types import ActuatorSetpoint, AttitudeSetpoint, PoseSample
 from drivers.mavsdk_link import MavsdkLink, attitude_message
 from drivers.natnet import decode_benchmark

@@ -16,10 +16,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from companion.app import Companion
+from companion.runtime.session import Companion
 from companion.config import load_vehicle
-from companion.flightlog import FlightLog
-from companion.wiring import sim_backend
+from companion.runtime.flightlog import FlightLog
+from companion.app.wiring import sim_backend
 from missions import load_mission
 
 

@@ -132,15 +132,15 @@ from typing import Any, Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.app import MOCAP_FORWARD_HZ, Companion
+from companion.runtime.session import MOCAP_FORWARD_HZ, Companion
 from companion.config import VehicleConfig, load_site, load_vehicle, with_changes
-from companion.control_socket import request
+from companion.app.control_socket import request
 from companion.errors import AerograspError, DeviceError, InputRejected, LogError, MissionError, PreflightError
-from companion.flightlog import FlightRecord, read_log
-from companion.loop import WallClock
-from companion.safety import Failsafe
+from companion.runtime.flightlog import FlightRecord, read_log
+from companion.runtime.loop import WallClock
+from companion.core.safety import Failsafe
 from companion.types import FlightMode, JointCommand, JointMode, PoseSample
-from companion.wiring import hardware_backend, scene_for
+from companion.app.wiring import hardware_backend, scene_for
 from missions import load_mission
 from missions.schema import MAX_DURATION_S
 from sim.emulated import GIL_SWITCH_INTERVAL_S, EmulatedVehicle
@@ -153,7 +153,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TEST_HOST_VEHICLE = ROOT / "tests" / "data" / "emulated-vehicle.toml"
 EMULATED_HOVER = ROOT / "tests" / "data" / "emulated-hover.toml"
 PICK_AND_PLACE = ROOT / "missions" / "builtin" / "pick-and-place.toml"
-CLI = [sys.executable, "-m", "companion.cli"]
+CLI = [sys.executable, "-m", "companion.app.cli"]
 ITEMS = tuple(f"S{k}" for k in range(1, 16))
 ALONE = ("S1", "S15")  # loop timings: nothing else of the scorecard runs beside their flight
 BENCH = ("S6", "S8", "S9", "S11")  # no vehicle flies: these run beside the flights

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import VehicleConfig, load_vehicle, with_changes
-from companion.report import DOF_KEYS
+from companion.app.report import DOF_KEYS
 
 
 def _parse_seeds(text: str) -> list[int]:
@@ -60,7 +60,7 @@ def apply_settings(cfg: VehicleConfig, settings: list[str]) -> VehicleConfig:
 
 
 def fly_one(job: tuple) -> dict:
-    from companion.runner import fly
+    from companion.app.runner import fly
     from missions import load_mission
 
     mission_name, controller, seed, truth, settings, vehicle = job

@@ -23,8 +23,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
-from .errors import ConfigError, field_error
-from .validation import finite_float, finite_vector, mavlink_url, natnet_endpoint, read_text_file
+from companion.errors import ConfigError, field_error
+from companion.validation import finite_float, finite_vector, mavlink_url, natnet_endpoint, read_text_file
 
 CONFIG_VERSION = 1
 INF = math.inf
@@ -233,7 +233,7 @@ class AdaptiveGains(Section):
 
 @dataclass(frozen=True)
 class AsmcGains(Section):
-    """Reconstruction of the baseline [liang2022adaptive]; see companion/control/asmc.py."""
+    """Reconstruction of the baseline [liang2022adaptive]; see companion/core/control/asmc.py."""
 
     variant: str = spec("model", choices=("model", "inertia"), basis="ASM")
     epsilon: float = spec(0.316, lo=1e-6, hi=10.0, basis="DER", doc="√δ")
@@ -263,7 +263,7 @@ class ControlConfig(Section):
     max_tilt_rad: float = spec(0.6, lo=0.05, hi=1.4, basis="ASM")
     attitude_ref_filter_hz: float = spec(25.0, lo=0.0, hi=200.0, basis="ASM", doc="2nd-order differentiator of φd, θd; 0 = zero derivatives")
     hover_thrust_estimator: bool = spec(True, basis="ASM", doc="departure 4: the hover thrust estimated in flight, as "
-                                        "PX4's MPC_USE_HTE (companion/control/hover_thrust.py); false: the configured value")
+                                        "PX4's MPC_USE_HTE (companion/core/control/hover_thrust.py); false: the configured value")
     adaptive: AdaptiveGains = _sub(AdaptiveGains)
     asmc: AsmcGains = _sub(AsmcGains)
     pid: PidGains = _sub(PidGains)
@@ -314,7 +314,7 @@ class WindConfig(Section):
 
 @dataclass(frozen=True)
 class OpeningConfig(Section):
-    """The gripper's opening routine (companion/release.py); calibrate every threshold on the rig."""
+    """The gripper's opening routine (companion/core/release.py); calibrate every threshold on the rig."""
 
     wind_motor_v: float = spec(4.9, lo=0.5, hi=12.0, basis="ASM", doc="average motor voltage winding in (400/600 duty at 7.4 V)")
     unwind_motor_v: float = spec(4.9, lo=0.5, hi=12.0, basis="ASM")

@@ -44,11 +44,11 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from . import _uam_dynamics as gen
-from .config import VehicleConfig
-from .errors import field_error
-from .frames import GRAVITY_M_S2, euler_zyx_to_rotmat, euler_rate_matrix
-from .validation import finite_float
+from companion import _uam_dynamics as gen
+from companion.config import VehicleConfig
+from companion.errors import field_error
+from companion.frames import GRAVITY_M_S2, euler_zyx_to_rotmat, euler_rate_matrix
+from companion.validation import finite_float
 
 N_DOF = 8
 BODIES = ("base", "link1", "link2")

@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
-from .types import (
+from companion.types import (
     DeviceFault,
     JointCommand,
     JointState,

@@ -12,8 +12,8 @@ from __future__ import annotations
 import math
 from typing import Mapping
 
-from .config import VehicleConfig
-from .types import VehicleTelemetry
+from companion.config import VehicleConfig
+from companion.types import VehicleTelemetry
 
 # COM_OBL_RC_ACT values PX4 documents; only Land and Hold work indoors without RC and GPS.
 _OBL_ACTIONS = {0: "Position", 1: "Altitude", 2: "Stabilized", 3: "Return", 4: "Land", 5: "Hold", 6: "Terminate", 7: "Disarm"}

@@ -13,7 +13,7 @@ from typing import Iterable
 
 import numpy as np
 
-from .errors import ConfigError, InputRejected, field_error
+from companion.errors import ConfigError, InputRejected, field_error
 
 
 def finite_float(name: str, value: object, lo: float = -math.inf, hi: float = math.inf) -> float:
@@ -122,7 +122,7 @@ def one_of(name: str, value: object, allowed: Iterable[str]) -> str:
 def joint_goal(command, mode) -> np.ndarray:
     """The (2,) goal of a JointCommand for an arm configured in ``mode``, or InputRejected naming
     the field: a command in the other mode, a missing or wrongly shaped goal, NaN or ±inf."""
-    from .types import JointMode  # types imports nothing from here; keep validation importable first
+    from companion.types import JointMode  # types imports nothing from here; keep validation importable first
 
     if command.mode is not mode:
         raise InputRejected(f"command.mode = {command.mode.value!r}: the arm is configured for {mode.value!r} (joints.mode)")

@@ -1,7 +1,7 @@
 """The PX4 stand-in's control: PX4's multicopter modules, written from PX4's sources and its
 default parameters, for the simulator and the PX4 emulator.
 
-It shares no code with ``companion.control``: a rotor-order, sign or scale error in the
+It shares no code with ``companion.core.control``: a rotor-order, sign or scale error in the
 companion's allocation cannot agree with itself here. It flies on the estimate it is given (the
 world gives it ``sim/px4_estimator.py``'s, never the plant's), and its output is what PX4's mixer
 sends the ESCs: four motor commands in 0..1, PX4's motor order. Every figure is tagged: SRC = a PX4

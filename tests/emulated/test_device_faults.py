@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from companion.config import load_vehicle
-from companion.safety import Failsafe
+from companion.core.safety import Failsafe
 from companion.types import DeviceFault, DeviceFaultKind, JointCommand, JointState
 from missions import load_mission
 from tests.integration.test_fly_missions import _fly_when_airborne

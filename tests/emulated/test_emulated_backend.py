@@ -22,7 +22,7 @@ from drivers import probe
 
 pytestmark = pytest.mark.timeout(60)
 
-CLI = [sys.executable, "-m", "companion.cli"]
+CLI = [sys.executable, "-m", "companion.app.cli"]
 
 
 def wait_for_file(path: Path, process: subprocess.Popen, within_s: float = 20.0) -> None:

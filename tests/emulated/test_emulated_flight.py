@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from companion.flightlog import read_log
+from companion.runtime.flightlog import read_log
 
 DATA = Path(__file__).parent.parent / "data"
 
@@ -16,7 +16,7 @@ DATA = Path(__file__).parent.parent / "data"
 def test_the_companion_takes_off_hovers_and_lands_through_every_real_driver(tmp_path):
     summary_path = tmp_path / "summary.json"
     run = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "run", str(DATA / "emulated-hover.toml"), "--backend", "emulated",
+        [sys.executable, "-m", "companion.app.cli", "run", str(DATA / "emulated-hover.toml"), "--backend", "emulated",
          "--vehicle", str(DATA / "emulated-vehicle.toml"), "--quiet", "--out", str(tmp_path / "run"),
          "--json", str(summary_path)],
         capture_output=True, text=True, timeout=150)
@@ -38,7 +38,7 @@ def test_pick_and_place_grasps_and_releases_through_every_real_driver(tmp_path):
     the bounds the simulator run meets (tests/integration/test_fly_missions.py)."""
     summary_path = tmp_path / "summary.json"
     run = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "run", "pick-and-place", "--backend", "emulated",
+        [sys.executable, "-m", "companion.app.cli", "run", "pick-and-place", "--backend", "emulated",
          "--vehicle", str(DATA / "emulated-vehicle.toml"), "--quiet", "--out", str(tmp_path / "run"),
          "--json", str(summary_path)],
         capture_output=True, text=True, timeout=240)

@@ -13,7 +13,7 @@ import serial
 
 from companion.config import load_vehicle, with_changes
 from companion.errors import DeviceError
-from companion.release import OpeningOutcome, OpeningRoutine
+from companion.core.release import OpeningOutcome, OpeningRoutine
 from companion.types import DeviceFaultKind
 from drivers import jrk_spool as jrk
 from drivers.jrk_spool import JrkSpool

@@ -21,11 +21,11 @@ import pytest
 
 from companion import frames
 from companion.config import load_vehicle, with_changes
-from companion.control import make_controller
-from companion.control.allocation import to_attitude_setpoint
+from companion.core.control import make_controller
+from companion.core.control.allocation import to_attitude_setpoint
 from companion.errors import ConfigError, DeviceError, PreflightError
-from companion.estimation import StateEstimator
-from companion.loop import WallClock
+from companion.core.estimation import StateEstimator
+from companion.runtime.loop import WallClock
 from companion.preflight import link_age_s
 from companion.types import ActuatorSetpoint, AttitudeSetpoint, FlightMode, JointMode, PoseSample
 from drivers.mavsdk_link import MavsdkLink, check_url, pose_covariance
@@ -440,7 +440,7 @@ def world_pose(world, lock, clock) -> PoseSample:
 def test_land_now_lands_a_holding_vehicle_and_leaves_a_landing_or_a_disarmed_one_alone():
     """`aerograsp land`, the unit's last resort once the service cannot restart: over the link alone."""
     from companion.config import SiteConfig
-    from companion.daemon import land_now
+    from companion.app.daemon import land_now
 
     cfg = vehicle_config()
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.cli import EXIT_CODES, main
+from companion.app.cli import EXIT_CODES, main
 
 HOVER = Path(__file__).parent.parent / "data" / "hover.toml"
 
@@ -158,7 +158,7 @@ def test_mavsdk_lines_go_through_python_logging_not_straight_to_the_terminal():
 
 
 def test_the_readme_lists_every_exit_code_the_cli_uses():
-    import companion.control_socket  # noqa: F401  (defines the daemon's error types)
+    import companion.app.control_socket  # noqa: F401  (defines the daemon's error types)
     from companion.errors import AerograspError
 
     def all_subclasses(cls):

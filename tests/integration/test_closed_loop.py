@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from companion.config import load_vehicle, with_changes
-from companion.control import make_controller
-from companion.control.allocation import to_actuator_setpoint, to_attitude_setpoint, to_joint_command
+from companion.core.control import make_controller
+from companion.core.control.allocation import to_actuator_setpoint, to_attitude_setpoint, to_joint_command
 from companion.frames import GRAVITY_M_S2
 from companion.model import ModelParams, UamModel
 from sim.autopilot import Px4StandIn

@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.app import Companion
+from companion.runtime.session import Companion
 from companion.config import load_vehicle
-from companion.control_socket import MAX_REQUEST_BYTES, request
-from companion.flightlog import read_log
+from companion.app.control_socket import MAX_REQUEST_BYTES, request
+from companion.runtime.flightlog import read_log
 from companion.types import FlightMode
-from companion.wiring import scene_for, sim_backend
+from companion.app.wiring import scene_for, sim_backend
 from missions import load_mission
 
 HOVER = Path(__file__).resolve().parents[1] / "data" / "hover.toml"
@@ -39,7 +39,7 @@ class Served:
         env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / f"{name}-notify.sock"), "WATCHDOG_USEC": "2000000"}
         backend_args = backend_args or ("--backend", "sim", "--scene", str(HOVER))
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "companion.cli", "serve", *backend_args, "--socket", str(self.sock_path),
+            [sys.executable, "-m", "companion.app.cli", "serve", *backend_args, "--socket", str(self.sock_path),
              "--runs-dir", str(tmp_path / "runs")],
             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -148,7 +148,7 @@ def test_daemon_flies_reports_refuses_aborts_and_lands_on_sigterm(tmp_path):
 
 
 def test_cli_without_daemon_says_so_in_one_line(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "companion.cli", "status", "--socket", str(tmp_path / "none.sock")],
+    out = subprocess.run([sys.executable, "-m", "companion.app.cli", "status", "--socket", str(tmp_path / "none.sock")],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 7
     assert out.stderr.count("\n") == 1 and "no daemon running" in out.stderr
@@ -231,7 +231,7 @@ def test_sigkill_then_restart_in_the_air_takes_over_and_lands_never_climbs(tmp_p
     endpoints_path = tmp_path / "endpoints.json"
     vehicle = Path(__file__).resolve().parents[1] / "data" / "emulated-vehicle.toml"
     # offboard loss → Hold (not Land), so the vehicle is still in the air however long the restart takes
-    emulator = subprocess.Popen([sys.executable, "-m", "companion.cli", "emulate", "--endpoints-json", str(endpoints_path),
+    emulator = subprocess.Popen([sys.executable, "-m", "companion.app.cli", "emulate", "--endpoints-json", str(endpoints_path),
                                  "--vehicle", str(vehicle), "--px4-param", "COM_OBL_RC_ACT=5"],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.app import Companion
-from companion.cli import main
+from companion.runtime.session import Companion
+from companion.app.cli import main
 from companion.config import load_vehicle
-from companion.flightlog import read_log
-from companion.runner import fly
-from companion.safety import Failsafe
-from companion.wiring import sim_backend
+from companion.runtime.flightlog import read_log
+from companion.app.runner import fly
+from companion.core.safety import Failsafe
+from companion.app.wiring import sim_backend
 from missions import load_mission
 
 CFG = load_vehicle()

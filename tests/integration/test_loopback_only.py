@@ -55,7 +55,7 @@ def run_isolated(args: list[str], cwd: Path, trace_file: Path, env: dict[str, st
     unshare = ["unshare", "--net"] if os.geteuid() == 0 else ["unshare", "--map-root-user", "--net"]
     command = " ".join([
         "ip link set lo up &&", "exec", shutil.which("strace") or "strace", "-f", "-qq", "--seccomp-bpf",
-        "-e", f"trace={TRACED_CALLS}", "-o", str(trace_file), sys.executable, "-m", "companion.cli", *args])
+        "-e", f"trace={TRACED_CALLS}", "-o", str(trace_file), sys.executable, "-m", "companion.app.cli", *args])
     return subprocess.run([*unshare, "sh", "-c", command], cwd=cwd, env=env, capture_output=True, text=True,
                           timeout=540, stdin=subprocess.DEVNULL)
 

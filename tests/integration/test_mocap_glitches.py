@@ -5,7 +5,7 @@ import dataclasses
 
 import numpy as np
 
-from companion.estimation import PoseVerdict
+from companion.core.estimation import PoseVerdict
 from missions import load_mission
 from tests.integration.test_fly_missions import CFG, HOVER, _fly_when_airborne
 

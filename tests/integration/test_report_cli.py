@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.cli import main
+from companion.app.cli import main
 from companion.config import load_vehicle
 from companion.errors import LogError
-from companion.flightlog import read_log
-from companion.runner import fly
+from companion.runtime.flightlog import read_log
+from companion.app.runner import fly
 from missions import load_mission
 
 CFG = load_vehicle()

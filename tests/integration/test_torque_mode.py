@@ -1,6 +1,6 @@
 """Pick-and-place with every DOF through the law (torque mode), through the full runtime on the
 simulator as `aerograsp run pick-and-place --vehicle tests/data/torque-mode.toml` flies it: the
-attitude columns are then the law's own loop, not the autopilot's (companion/report.py,
+attitude columns are then the law's own loop, not the autopilot's (companion/app/report.py,
 ``closed_by``). One flight of the paper's law, seed 0; measured values in comments."""
 
 import json
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from companion.config import load_vehicle
-from companion.flightlog import read_log
+from companion.runtime.flightlog import read_log
 from companion.model import ModelParams, UamModel
-from companion.report import closed_by
-from companion.runner import fly
+from companion.app.report import closed_by
+from companion.app.runner import fly
 from missions import load_mission
 
 CFG = load_vehicle(Path(__file__).parent.parent / "data" / "torque-mode.toml")

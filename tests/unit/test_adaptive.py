@@ -7,10 +7,10 @@ import pytest
 
 from companion import frames
 from companion.config import load_vehicle, with_changes
-from companion.control import make_controller
-from companion.control.adaptive import ATTITUDE_MODE_DOFS, AttitudeReferenceFilter, gain_scale
-from companion.control.allocation import rotor_geometry
-from companion.control.pid import MC_RATE_I, MC_RATE_INT_LIM
+from companion.core.control import make_controller
+from companion.core.control.adaptive import ATTITUDE_MODE_DOFS, AttitudeReferenceFilter, gain_scale
+from companion.core.control.allocation import rotor_geometry
+from companion.core.control.pid import MC_RATE_I, MC_RATE_INT_LIM
 from companion.frames import body_z_axis_from_euler, euler_torque_to_body_torque
 from companion.errors import InputRejected
 from companion.model import ModelParams, UamModel

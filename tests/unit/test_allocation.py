@@ -6,7 +6,7 @@ import pytest
 
 from companion import frames
 from companion.config import load_vehicle, with_changes
-from companion.control.allocation import (
+from companion.core.control.allocation import (
     ControlOutput, allocation_saturated, attitude_from_force, limit_tilt, mix_x, mix_x_report, rotor_geometry,
     to_actuator_setpoint, to_attitude_setpoint, to_joint_command)
 from companion.frames import body_torque_to_euler_torque, body_z_axis_from_euler, euler_torque_to_body_torque

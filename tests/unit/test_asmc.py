@@ -8,8 +8,8 @@ import pytest
 
 from companion import frames
 from companion.config import load_vehicle, with_changes
-from companion.control import make_controller
-from companion.control.adaptive import gain_scale
+from companion.core.control import make_controller
+from companion.core.control.adaptive import gain_scale
 from companion.model import ModelParams, UamModel
 
 _SHIPPED = load_vehicle()

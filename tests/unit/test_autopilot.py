@@ -80,7 +80,7 @@ def test_a_roll_command_raises_the_left_motors_3_and_2():
 
 
 def test_unit_controls_are_the_companions_full_scales_on_a_nominal_vehicle():
-    """companion/control/allocation.py assumes a unit control means 4 f_max of collective,
+    """companion/core/control/allocation.py assumes a unit control means 4 f_max of collective,
     2 L f_max of roll or pitch and 4 k f_max of yaw torque: PX4's table gives exactly that."""
     ap = Px4StandIn(CFG, params=PARAMS)
     torque_norm = np.array([0.05, -0.02, 0.1])
@@ -329,7 +329,7 @@ def test_position_hold_recovers_an_offset_and_land_descends_at_mpc_land_speed():
 
 # --- nothing in sim/ imports the companion's brain ---------------------------------------------------
 
-FORBIDDEN = ("companion.control", "companion.estimation", "companion.safety", "companion.app")
+FORBIDDEN = ("companion.core.control", "companion.core.estimation", "companion.core.safety", "companion.runtime.session")
 BASE_MODULES = {"companion", "companion.frames", "companion.types", "companion.config", "companion.validation",
                 "companion.errors"}
 FIRST_PARTY = ("companion", "sim", "missions", "drivers")

@@ -5,7 +5,7 @@ import stat
 
 import pytest
 
-from companion.control_socket import (
+from companion.app.control_socket import (
     MAX_REQUEST_BYTES,
     DaemonUnavailable,
     ProtocolError,

@@ -9,13 +9,13 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from companion import daemon as daemon_module
+from companion.app import daemon as daemon_module
 from companion.config import load_vehicle
-from companion.daemon import Daemon
+from companion.app.daemon import Daemon
 from companion.errors import DeviceError
 from companion.ports import LinkStats
 from companion.types import FlightMode, VehicleTelemetry
-from companion.wiring import sim_backend
+from companion.app.wiring import sim_backend
 from missions import load_mission
 from sim.devices import SimFlightLink
 
@@ -114,7 +114,7 @@ def test_status_shows_a_dead_link_by_its_age_though_its_last_sample_looks_health
 
 
 def test_only_a_preflight_refusal_is_called_a_refusal():
-    from companion.daemon import flight_failure
+    from companion.app.daemon import flight_failure
     from companion.errors import PreflightError
 
     assert flight_failure(PreflightError(["COM_OF_LOSS_T = 0"]), flew=False).startswith("refused: preflight failed")

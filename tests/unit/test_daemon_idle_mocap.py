@@ -6,10 +6,10 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from companion.app import MocapForwarder
+from companion.runtime.session import MocapForwarder
 from companion.config import load_vehicle
-from companion.daemon import Daemon, _estimator, format_status
-from companion.estimation import StateEstimator
+from companion.app.daemon import Daemon, _estimator, format_status
+from companion.core.estimation import StateEstimator
 from companion.types import PoseSample
 
 FRAME_S = 0.02  # one frame per idle tick (50 Hz)

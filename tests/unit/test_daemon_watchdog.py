@@ -4,7 +4,7 @@ import asyncio
 from types import SimpleNamespace
 
 from companion.config import load_vehicle
-from companion.daemon import Daemon
+from companion.app.daemon import Daemon
 
 
 class CountingNotifier:

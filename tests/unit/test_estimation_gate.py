@@ -9,7 +9,7 @@ import pytest
 
 from companion import frames
 from companion.config import MocapSensorConfig, SafetyConfig
-from companion.estimation import EstimatorTuning, PoseVerdict, StateEstimator, gate_distance_sq, is_pose, reachable
+from companion.core.estimation import EstimatorTuning, PoseVerdict, StateEstimator, gate_distance_sq, is_pose, reachable
 from companion.frames import rotation_vector
 from companion.types import ImuSample, PoseSample
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from companion.control.allocation import ControlOutput
+from companion.core.control.allocation import ControlOutput
 from companion.errors import AerograspError
-from companion.flightlog import FlightLog, dumps_json_safe, loads_json_strict, read_log, to_json_safe
+from companion.runtime.flightlog import FlightLog, dumps_json_safe, loads_json_strict, read_log, to_json_safe
 from companion.types import AttitudeSetpoint, JointCommand, JointMode, Reference, StateEstimate
 from sim.gripper import BandState
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from companion.control.hover_thrust import GATE_SD, MAX_RELATIVE_ERROR, HoverThrustEstimator
+from companion.core.control.hover_thrust import GATE_SD, MAX_RELATIVE_ERROR, HoverThrustEstimator
 from companion.frames import GRAVITY_M_S2
 
 CONFIGURED = 0.354

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from companion.config import load_site
-from companion.daemon import (SERVICE_COMMANDS, SERVICE_FILES, SERVICE_GROUPS, SITE_TEMPLATE, install_service,
+from companion.app.daemon import (SERVICE_COMMANDS, SERVICE_FILES, SERVICE_GROUPS, SITE_TEMPLATE, install_service,
                               service_source_dir)
 from companion.errors import DeviceError
 

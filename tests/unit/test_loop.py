@@ -4,7 +4,7 @@ import asyncio
 
 import pytest
 
-from companion.loop import FixedRateLoop
+from companion.runtime.loop import FixedRateLoop
 
 
 class StepClock:

@@ -4,7 +4,7 @@ report, and preflight must wait for a real one instead of listing every sensor a
 from mavsdk.plugins.telemetry import Health
 
 from companion.config import load_vehicle
-from companion.loop import WallClock
+from companion.runtime.loop import WallClock
 from drivers.mavsdk_link import MavsdkLink
 
 

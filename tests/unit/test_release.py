@@ -9,7 +9,7 @@ import math
 import pytest
 
 from companion.config import load_vehicle, with_changes
-from companion.release import JRK_NO_POWER, OpeningOutcome, OpeningRoutine
+from companion.core.release import JRK_NO_POWER, OpeningOutcome, OpeningRoutine
 from companion.types import SpoolState
 from sim.emulators.jrk import SpoolBench
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from companion.errors import ConfigError, LogError
-from companion.flightlog import FlightLog
-from companion.report import (
+from companion.runtime.flightlog import FlightLog
+from companion.app.report import (
     DOF_KEYS,
     NOT_HELD,
     PAPER_TABLE_I,

@@ -5,7 +5,7 @@ import math
 import numpy as np
 
 from companion.config import SafetyConfig
-from companion.safety import Failsafe, FailsafeMachine, geofence, pose_check, rates, tilt
+from companion.core.safety import Failsafe, FailsafeMachine, geofence, pose_check, rates, tilt
 
 CFG = SafetyConfig()
 

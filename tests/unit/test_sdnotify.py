@@ -1,7 +1,7 @@
 import os
 import socket
 
-from companion.sdnotify import Notifier
+from companion.app.sdnotify import Notifier
 
 
 def _listener(tmp_path):

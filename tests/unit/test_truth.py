@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from companion.config import load_vehicle
-from companion.control import make_controller
+from companion.core.control import make_controller
 from companion.errors import ConfigError
 from companion.model import ModelParams
 from sim.plant import Plant, Scene

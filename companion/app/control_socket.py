@@ -18,8 +18,8 @@ import stat
 from pathlib import Path
 from typing import Any, Awaitable, Callable, Mapping
 
-from .errors import AerograspError
-from .flightlog import dumps_json_safe, loads_json_strict
+from companion.errors import AerograspError
+from companion.runtime.flightlog import dumps_json_safe, loads_json_strict
 
 MAX_REQUEST_BYTES = 4096
 MAX_REPLY_BYTES = 4 * 1024 * 1024

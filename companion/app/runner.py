@@ -16,16 +16,16 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from . import __version__
-from .app import Companion, RunResult
-from .config import SiteConfig, VehicleConfig, load_vehicle
-from .errors import ConfigError
-from .flightlog import FlightLog, dumps_json_safe
-from .report import (DOF_KEYS, closed_by_of, comparison_table, controller_comparison, find_logs, report_from_log,
+from companion import __version__
+from companion.runtime.session import Companion, RunResult
+from companion.config import SiteConfig, VehicleConfig, load_vehicle
+from companion.errors import ConfigError
+from companion.runtime.flightlog import FlightLog, dumps_json_safe
+from companion.app.report import (DOF_KEYS, closed_by_of, comparison_table, controller_comparison, find_logs, report_from_log,
                      report_from_logs)
-from .report import paper_rows as _paper_rows
-from .outputs import prepare_output_dir
-from .wiring import open_backend, simulated_truth
+from companion.app.report import paper_rows as _paper_rows
+from companion.app.outputs import prepare_output_dir
+from companion.app.wiring import open_backend, simulated_truth
 
 RUNS_DIR = Path("runs")
 
@@ -41,7 +41,7 @@ def _choose_backend(requested: str, cfg: VehicleConfig, site: SiteConfig, say: C
     """``auto`` probes where ``site`` says the devices are (the site file and the endpoint flags)."""
     if requested != "auto":
         return requested
-    from .wiring import probe_backend
+    from companion.app.wiring import probe_backend
 
     found = probe_backend(cfg, site)
     if found == "sim":

@@ -41,13 +41,10 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .errors import LogError, field_error
-from .flightlog import FlightRecord, dumps_json_safe, read_log, to_json_safe
-from .frames import wrap_angle
+from companion.errors import LogError, field_error
+from companion.runtime.flightlog import FlightRecord, dumps_json_safe, read_log, to_json_safe
+from companion.core.metrics import DOF_KEYS, in_report_units, rms_per_dof, tracking_error
 
-DOF_KEYS = ("x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg", "alpha1_deg", "alpha2_deg")
-_WRAPPED = (3, 4, 5)  # Euler angles wrap; joint angles do not
-_DEGREES = (3, 4, 5, 6, 7)
 
 # SRC: the paper's Table I (scenario 1) and Table II (scenario 2), in DOF_KEYS order.
 PAPER_TABLE_I = {
@@ -78,40 +75,11 @@ FIGURE_DPI = 100  # 800 × 600 px
 FIGURE_GROUPS = {"position": (0, 1, 2), "attitude": (3, 4, 5), "arm": (6, 7)}
 
 
-# --- numbers ---------------------------------------------------------------------------------------
-
-def tracking_error(chi, chi_ref) -> np.ndarray:
-    """e = χ − χ_d (..., 8), SI units, the Euler-angle errors wrapped to [−π, π)."""
-    err = np.asarray(chi, dtype=float) - np.asarray(chi_ref, dtype=float)
-    err[..., _WRAPPED] = wrap_angle(err[..., _WRAPPED])
-    return err
-
-
-def in_report_units(err_si) -> np.ndarray:
-    """Metres and degrees, as the paper's tables."""
-    out = np.array(err_si, dtype=float)
-    out[..., _DEGREES] = np.degrees(out[..., _DEGREES])
-    return out
-
-
-def rms_per_dof(chi, chi_ref, tracked=None) -> dict[str, float]:
-    """RMS of χ − χ_d per DOF over the rows where ``tracked`` (all rows if None); NaN rows of a DOF
-    are left out, a DOF with no valid row gives NaN."""
-    err = in_report_units(tracking_error(chi, chi_ref))
-    if tracked is not None:
-        err = err[np.asarray(tracked, dtype=bool)]
-    out = {}
-    for i, key in enumerate(DOF_KEYS):
-        column = err[:, i][np.isfinite(err[:, i])]
-        out[key] = float(np.sqrt(np.mean(column**2))) if column.size else math.nan
-    return out
-
-
 def closed_by(output_mode: str, joint_mode: str) -> dict[str, str]:
     """What closed each DOF column (keys ``DOF_KEYS``): ``"law"``, ``"autopilot"`` or ``"servo loop"``.
 
     x, y, z are always the law's. In attitude mode the autopilot closes φ, θ and ψ (the law's yaw
-    term is not sent, only ψd; companion/control/adaptive.py); in torque mode the law closes all
+    term is not sent, only ψd; companion/core/control/adaptive.py); in torque mode the law closes all
     three. The joints are the law's in current mode (its τα as Goal Current) and the servos' own
     position loops' in position mode."""
     if output_mode not in ("attitude", "torque"):

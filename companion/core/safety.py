@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import SafetyConfig
-from .types import DeviceFault
+from companion.config import SafetyConfig
+from companion.types import DeviceFault
 
 
 class Failsafe(enum.Enum):

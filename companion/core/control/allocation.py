@@ -43,9 +43,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import RotorConfig, VehicleConfig
-from ..frames import GRAVITY_M_S2, euler_zyx_to_quat, stack_components
-from ..types import ActuatorSetpoint, AttitudeSetpoint, JointCommand, JointMode
+from companion.config import RotorConfig, VehicleConfig
+from companion.frames import GRAVITY_M_S2, euler_zyx_to_quat, stack_components
+from companion.types import ActuatorSetpoint, AttitudeSetpoint, JointCommand, JointMode
 
 # Rotor layout in units of a = L/√2 (FLU), and the sign of each rotor's yaw reaction torque.
 _ROTOR_X = np.array([1.0, -1.0, 1.0, -1.0])
@@ -251,7 +251,7 @@ def _scalar_or_array(x: np.ndarray) -> float | np.ndarray:
 def to_attitude_setpoint(out: ControlOutput, cfg: VehicleConfig, hover_thrust_norm=None) -> AttitudeSetpoint:
     """Attitude mode: q_d from (φd, θd, ψd), thrust 0..1 through the hover-thrust calibration
     ``thrust_norm = h · u1 / (m̂ g)``, h the configured ``hover_thrust_norm`` or, given, the
-    in-flight estimate (companion/control/hover_thrust.py)."""
+    in-flight estimate (companion/core/control/hover_thrust.py)."""
     hover = cfg.control.hover_thrust_norm if hover_thrust_norm is None else hover_thrust_norm
     per_n = hover / (cfg.control.nominal_mass_kg * GRAVITY_M_S2)
     thrust = np.clip(np.asarray(out.thrust_n) * per_n, 0.0, 1.0)

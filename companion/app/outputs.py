@@ -10,7 +10,7 @@ import os
 import sys
 from pathlib import Path
 
-from .errors import ConfigError
+from companion.errors import ConfigError
 
 STDOUT = "-"
 

@@ -1,7 +1,7 @@
 """The hover thrust, estimated in flight: departure 4 (``ControlConfig.hover_thrust_estimator``).
 
 Every controller here turns its thrust in newtons into PX4's normalised collective through the
-hover-thrust calibration, ``thrust_norm = h · u1 / (m̂ g)`` (companion/control/allocation.py).
+hover-thrust calibration, ``thrust_norm = h · u1 / (m̂ g)`` (companion/core/control/allocation.py).
 With the configured ``h = hover_thrust_norm`` that is exact only on the vehicle the file
 describes: a real airframe 10 % heavier, or rotors 5 % weaker, leaves a standing thrust deficit
 that the paper's law, having no integral action, carries as a height error (measured on the
@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..frames import GRAVITY_M_S2
+from companion.frames import GRAVITY_M_S2
 
 PROCESS_NOISE_PER_S = 0.0036  # SRC: HTE_HT_NOISE
 INITIAL_STD = 0.1  # SRC: HTE_HT_ERR_INIT

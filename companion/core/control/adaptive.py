@@ -73,7 +73,7 @@ Departures from the printed law: each explicit, switchable and tested
    feed-forward's m̂. ``attitude_gain_units = "inertia"`` gives the attitude rows D = M̂_jj as
    well, for comparison.
 
-Departure 4 is the hover thrust estimated in flight (companion/control/hover_thrust.py).
+Departure 4 is the hover thrust estimated in flight (companion/core/control/hover_thrust.py).
 
 Departures 5 and 6 act only in torque mode, on the attitude rows the law closes there and the
 autopilot closes in attitude mode. Without integral action the law carries a moment on those
@@ -154,10 +154,10 @@ import abc
 
 import numpy as np
 
-from ..config import AdaptiveGains, VehicleConfig
-from ..errors import InputRejected
-from ..frames import GRAVITY_M_S2, body_z_axis_from_euler, euler_torque_to_body_torque
-from .allocation import ActuatorLimits, ControlOutput, attitude_from_force, broadcast_copy, limit_tilt, rotor_geometry
+from companion.config import AdaptiveGains, VehicleConfig
+from companion.frames import GRAVITY_M_S2, body_z_axis_from_euler, euler_torque_to_body_torque
+from companion.core.control.timing import StepTimer
+from companion.core.control.allocation import ActuatorLimits, ControlOutput, attitude_from_force, broadcast_copy, limit_tilt, rotor_geometry
 
 _POWERS = np.arange(3.0)  # ‖ξ‖^i, i = 0, 1, 2
 TORQUE_DOFS = np.arange(8)
@@ -176,7 +176,7 @@ def gain_scale(cfg: VehicleConfig) -> np.ndarray:
     gains = cfg.control.adaptive
     if gains.gain_units == "physical":
         return np.ones(8)
-    from ..model import ModelParams, UamModel
+    from companion.model import ModelParams, UamModel
 
     chi = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, *_SCALE_POSE_ALPHA_RAD])
     scale = np.diagonal(UamModel(ModelParams.from_vehicle(cfg, with_payload=False)).mass_matrix(chi)).copy()
@@ -202,30 +202,6 @@ class LeakyGain:
         if frozen.any():
             forcing = forcing * ~frozen[..., None]
         return np.minimum(k * np.exp(-self.leak * dt_s) + forcing * gain, self.k_max)
-
-
-class StepTimer:
-    """The interval since the previous step: 0 on the first step after ``reset()``; time going
-    backwards is rejected."""
-
-    def __init__(self) -> None:
-        self.reset()
-
-    def reset(self) -> None:
-        self.previous_s: float | None = None
-
-    @property
-    def started(self) -> bool:
-        return self.previous_s is not None
-
-    def elapsed(self, t_s: float) -> float:
-        previous, self.previous_s = self.previous_s, t_s
-        if previous is None:
-            return 0.0
-        if not t_s >= previous:
-            self.previous_s = previous
-            raise InputRejected(f"t_s = {t_s!r}: must not be before the previous step's {previous!r}")
-        return t_s - previous
 
 
 class AttitudeReferenceFilter:
@@ -268,8 +244,8 @@ class AttitudeLoad:
     saturated (the anti-windup rule)."""
 
     def __init__(self, cfg: VehicleConfig, batch_shape: tuple[int, ...], feedforward: bool, integrator: bool):
-        from ..model import ModelParams, UamModel
-        from .pid import MC_RATE_I, MC_RATE_INT_LIM  # pid.py builds on this module: imported when used
+        from companion.model import ModelParams, UamModel
+        from companion.core.control.pid import MC_RATE_I, MC_RATE_INT_LIM  # pid.py builds on this module: imported when used
 
         self._model = UamModel(ModelParams.from_vehicle(cfg, with_payload=False)) if feedforward else None
         full_scale_nm = rotor_geometry(cfg.rotors).torque_full_scale_nm

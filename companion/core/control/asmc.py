@@ -25,7 +25,7 @@ M̂, Ĉ, ĝ are ``companion.model.UamModel`` with the NOMINAL parameters
 ``ModelParams.from_vehicle(cfg, with_payload=False)``: exact for the vehicle as built, blind to a
 grasped object, which is the mismatch the paper's comparison exploits. The sliding variable, the
 output modes, the under-actuated mapping, the attitude-reference filter and the anti-windup rule
-are those of the paper's law (``companion.control.adaptive``).
+are those of the paper's law (``companion.core.control.adaptive``).
 
 Roll and pitch are not independent references here: (φd, θd) come from the very force this law
 computes. Their reference accelerations are zero (adaptive.py: a filtered second derivative is
@@ -53,9 +53,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..config import VehicleConfig
-from ..model import ModelParams, UamModel
-from .adaptive import LeakyGain, PaperAdaptation, SlidingLawController
+from companion.config import VehicleConfig
+from companion.model import ModelParams, UamModel
+from companion.core.control.adaptive import LeakyGain, PaperAdaptation, SlidingLawController
 
 
 def _matvec(m: np.ndarray, v: np.ndarray) -> np.ndarray:

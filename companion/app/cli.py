@@ -14,7 +14,7 @@ import logging
 import sys
 from pathlib import Path
 
-from .errors import AerograspError, ConfigError, field_error
+from companion.errors import AerograspError, ConfigError, field_error
 
 BACKENDS = ("auto", "sim", "emulated", "hardware")
 CONTROLLERS = ("adaptive", "asmc", "pid")
@@ -52,7 +52,7 @@ def _add_endpoint_options(p: argparse.ArgumentParser) -> None:
 
 def load_site_from_args(args: argparse.Namespace):
     """The site of the endpoint options: the site file, then each endpoint flag given."""
-    from .config import ENDPOINT_FLAGS, load_site
+    from companion.config import ENDPOINT_FLAGS, load_site
 
     return load_site(args.site, {name: getattr(args, name) for name in ENDPOINT_FLAGS})
 
@@ -147,8 +147,8 @@ def main(argv: list[str] | None = None) -> int:
         with contextlib.redirect_stdout(sys.stderr) if json_to_stdout else contextlib.nullcontext():
             code, result = _dispatch(args)
         if result is not None and getattr(args, "json", None) is not None:
-            from .flightlog import dumps_json_safe
-            from .outputs import write_json
+            from companion.runtime.flightlog import dumps_json_safe
+            from companion.app.outputs import write_json
 
             write_json(args.json, dumps_json_safe(result, indent=2), stdout=stdout)
         return code
@@ -168,7 +168,7 @@ def _configure_logging(quiet: bool) -> None:
 
 def _check_args(args: argparse.Namespace) -> None:
     """Every argument whose limit argparse cannot express, and every output path, before any work."""
-    from .outputs import check_output_file, prepare_output_dir
+    from companion.app.outputs import check_output_file, prepare_output_dir
 
     seed = getattr(args, "seed", None)
     if seed is not None and not 0 <= seed <= SEED_MAX:
@@ -178,7 +178,7 @@ def _check_args(args: argparse.Namespace) -> None:
         raise field_error("--lines", lines, "must be an integer within [1, 1000]")
     truth = getattr(args, "truth", None)
     if truth is not None and truth not in TRUTH_KINDS:
-        from .config import read_toml
+        from companion.config import read_toml
 
         if not truth.strip():
             raise field_error("--truth", truth, "must be randomized, nominal or a truth file")
@@ -197,7 +197,7 @@ def _check_args(args: argparse.Namespace) -> None:
 
 def _dispatch(args: argparse.Namespace) -> tuple[int, object]:
     """(exit code, the result that ``--json`` writes, or None)."""
-    from . import runner
+    from companion.runtime.session import runner
 
     if args.command == "run":
         summary = runner.run_command(args)
@@ -221,16 +221,16 @@ def _dispatch(args: argparse.Namespace) -> tuple[int, object]:
     if args.command == "doctor":
         return _doctor(args)
     if args.command == "serve":
-        from .daemon import serve_command
+        from companion.app.daemon import serve_command
         return serve_command(args), None
     if args.command == "land":
-        from .daemon import land_command
+        from companion.app.daemon import land_command
         return land_command(args), None
     if args.command in ("status", "start", "abort", "kill", "logs"):
-        from .daemon import client_command
+        from companion.app.daemon import client_command
         return client_command(args), None
     if args.command == "install-service":
-        from .daemon import install_service
+        from companion.app.daemon import install_service
         return install_service(args.root, dry_run=args.dry_run), None
     raise AssertionError(args.command)
 
@@ -238,8 +238,8 @@ def _dispatch(args: argparse.Namespace) -> tuple[int, object]:
 def _emulate(args: argparse.Namespace) -> int:
     from missions import load_mission
 
-    from .config import load_vehicle
-    from .wiring import emulate
+    from companion.config import load_vehicle
+    from companion.app.wiring import emulate
 
     cfg = load_vehicle(args.vehicle)
     mission = load_mission(args.mission, vehicle=cfg) if args.mission else None
@@ -248,7 +248,7 @@ def _emulate(args: argparse.Namespace) -> int:
 
 
 def _px4_params(pairs: list[str]) -> dict[str, float]:
-    from .validation import finite_float
+    from companion.validation import finite_float
 
     params = {}
     for pair in pairs:
@@ -265,8 +265,8 @@ def _px4_params(pairs: list[str]) -> dict[str, float]:
 
 def _doctor(args: argparse.Namespace) -> tuple[int, dict]:
     """Exit 0 when every device was found without a problem, 3 otherwise."""
-    from .config import load_vehicle, site_path
-    from .wiring import doctor
+    from companion.config import load_vehicle, site_path
+    from companion.app.wiring import doctor
 
     site_file = args.site or site_path()
     print(f"site file  {site_file if site_file is not None else 'none (local defaults; see --site)'}")

@@ -15,9 +15,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config import SiteConfig, VehicleConfig
-from .errors import ConfigError
-from .app import Ports
+from companion.config import SiteConfig, VehicleConfig
+from companion.errors import ConfigError
+from companion.runtime.session import Ports
 
 
 @dataclass
@@ -82,7 +82,7 @@ def _driver_ports(cfg: VehicleConfig, site: SiteConfig) -> Ports:
     from drivers.mavsdk_link import MavsdkLink
     from drivers.natnet import NatNetClient
 
-    from .loop import WallClock
+    from companion.runtime.loop import WallClock
 
     if not site.natnet_configured:
         raise ConfigError("natnet = '': no NatNet server configured for the hardware backend (set natnet in the "
@@ -111,7 +111,7 @@ class _StartRetried:
         self._attempts = attempts
 
     async def start(self) -> None:
-        from .errors import DeviceError
+        from companion.errors import DeviceError
 
         for attempt in range(1, self._attempts + 1):
             try:
@@ -146,7 +146,7 @@ def emulated_backend(cfg: VehicleConfig, mission, seed: int, truth=None):
 
     from sim.emulated import spec_json
 
-    from .errors import DeviceError
+    from companion.errors import DeviceError
 
     with tempfile.TemporaryDirectory(prefix="aerograsp-emulated-") as tmp:
         spec_path, endpoints_path, stderr_path = Path(tmp, "spec.json"), Path(tmp, "endpoints.json"), Path(tmp, "stderr")

@@ -34,11 +34,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..config import PidGains, VehicleConfig
-from ..frames import (GRAVITY_M_S2, body_torque_to_euler_torque, body_z_axis_from_euler, euler_rate_matrix,
+from companion.config import PidGains, VehicleConfig
+from companion.frames import (GRAVITY_M_S2, body_torque_to_euler_torque, body_z_axis_from_euler, euler_rate_matrix,
                       euler_zyx_to_quat, quat_conjugate, quat_multiply)
-from .adaptive import StepTimer
-from .allocation import ActuatorLimits, ControlOutput, attitude_from_force, broadcast_copy, limit_tilt, rotor_geometry
+from companion.core.control.timing import StepTimer
+from companion.core.control.allocation import ActuatorLimits, ControlOutput, attitude_from_force, broadcast_copy, limit_tilt, rotor_geometry
 
 MC_ATTITUDE_P = np.array([6.5, 6.5, 2.8])  # SRC: MC_ROLL_P, MC_PITCH_P (long-standing 6.5; some recent trees 4.0), MC_YAW_P
 MC_RATE_MAX_RAD_S = np.radians([220.0, 220.0, 200.0])  # SRC: MC_ROLLRATE_MAX, MC_PITCHRATE_MAX, MC_YAWRATE_MAX

@@ -2,7 +2,7 @@
 
 It opens the backend's devices, runs the preflight checks continuously while disarmed (and keeps
 forwarding the mocap pose so the autopilot's estimator is warm), and flies one mission at a time
-on request over the control socket (:mod:`companion.control_socket`). Under systemd
+on request over the control socket (:mod:`companion.app.control_socket`). Under systemd
 (``Type=notify``) it sends READY=1 once the devices are up and WATCHDOG=1 only while a loop —
 the idle monitor's or the flight's — has completed ticks since the previous kick, so a stalled
 loop stops the kicks and systemd restarts the service. SIGTERM/SIGINT land a flying vehicle,
@@ -27,17 +27,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .app import MOCAP_FORWARD_HZ, Companion, MocapForwarder, Ports, land_unless_landing
-from .config import SiteConfig, VehicleConfig
-from .control_socket import serve as serve_socket
-from .errors import AerograspError, ConfigError, DeviceError, PreflightError
-from .estimation import StateEstimator
-from .flightlog import FlightLog, dumps_json_safe
-from .loop import FixedRateLoop
-from .preflight import link_age_s
-from .sdnotify import Notifier
-from .types import StateEstimate, VehicleTelemetry
-from .wiring import open_backend
+from companion.runtime.session import MOCAP_FORWARD_HZ, Companion, MocapForwarder, Ports, land_unless_landing
+from companion.config import SiteConfig, VehicleConfig
+from companion.app.control_socket import serve as serve_socket
+from companion.errors import AerograspError, ConfigError, DeviceError, PreflightError
+from companion.core.estimation import StateEstimator
+from companion.runtime.flightlog import FlightLog, dumps_json_safe
+from companion.runtime.loop import FixedRateLoop
+from companion.preflight import link_age_s
+from companion.app.sdnotify import Notifier
+from companion.types import StateEstimate, VehicleTelemetry
+from companion.app.wiring import open_backend
 
 PREFLIGHT_PERIOD_S = 1.0
 AUTOPILOT_TIMEOUT_S = 10.0
@@ -253,7 +253,7 @@ class Daemon:
         return flight
 
     async def _fly(self, flight: _Flight, stack: contextlib.ExitStack) -> None:
-        from .runner import summarize
+        from companion.app.runner import summarize
 
         wall0 = time.monotonic()
         try:
@@ -439,9 +439,9 @@ def _estimator(estimator: StateEstimator, est: StateEstimate | None) -> dict:
 def serve_command(args) -> int:
     from missions import builtin_missions, load_mission
 
-    from .config import load_vehicle
-    from .control_socket import default_socket_path
-    from .runner import RUNS_DIR, _choose_backend
+    from companion.config import load_vehicle
+    from companion.app.control_socket import default_socket_path
+    from companion.app.runner import RUNS_DIR, _choose_backend
 
     cfg = load_vehicle(args.config)
     scene = load_mission(args.scene or next(iter(builtin_missions())), vehicle=cfg)
@@ -462,7 +462,7 @@ async def land_now(cfg: VehicleConfig, site: SiteConfig) -> str:
     offboard loss would otherwise hover until the battery is flat). Says what it found and did."""
     from drivers.mavsdk_link import MavsdkLink
 
-    from .loop import WallClock
+    from companion.runtime.loop import WallClock
 
     clock = WallClock()
     link = MavsdkLink(cfg, clock, site.mavlink)
@@ -484,7 +484,7 @@ async def land_now(cfg: VehicleConfig, site: SiteConfig) -> str:
 
 
 def land_command(args) -> int:
-    from .config import load_vehicle
+    from companion.config import load_vehicle
 
     print(f"aerograsp land: {asyncio.run(land_now(load_vehicle(args.config), args.site_config))}", flush=True)
     return 0
@@ -495,7 +495,7 @@ def client_command(args) -> int:
     import json
     import sys
 
-    from .control_socket import default_socket_path, request
+    from companion.app.control_socket import default_socket_path, request
 
     path = args.socket or default_socket_path()
     if args.command == "kill" and not args.yes:
@@ -597,7 +597,7 @@ def service_source_dir() -> Path:
     copies a wheel installs under <prefix>/share/aerograsp/systemd."""
     import sys
 
-    checkout = Path(__file__).resolve().parent.parent / "systemd"
+    checkout = Path(__file__).resolve().parents[2] / "systemd"
     return checkout if checkout.is_dir() else Path(sys.prefix) / "share" / "aerograsp" / "systemd"
 
 
@@ -695,7 +695,7 @@ def install_service(root: Path = Path("/"), *, dry_run: bool = False, source_dir
     for dropin in (root / path for path in NETWORK_DROPINS):
         print(f"{verb} {dropin} (what the unit may reach beside loopback, from {site_source})")
         if not dry_run:
-            from .config import load_site
+            from companion.config import load_site
 
             dropin.parent.mkdir(parents=True, exist_ok=True)
             dropin.write_text(network_dropin(load_site(site_source)), encoding="utf-8")

@@ -24,19 +24,21 @@ import numpy as np
 
 from missions import Mission, MissionSequencer
 
-from . import frames, safety
-from .config import VehicleConfig
-from .control import make_controller
-from .control.allocation import to_actuator_setpoint, to_attitude_setpoint, to_joint_command
-from .control.hover_thrust import HoverThrustEstimator
-from .errors import DeviceError, InputRejected, PreflightError
-from .estimation import PoseVerdict, StateEstimator
-from .loop import FixedRateLoop, LoopStats
-from .ports import ArmActuator, Clock, FlightLink, PoseSource, SpoolMotor
-from .release import OpeningRoutine
-from .report import rms_per_dof
-from .safety import Failsafe, FailsafeMachine
-from .types import AttitudeSetpoint, FlightMode, OutputMode, PoseSample, Reference, StateEstimate, VehicleTelemetry
+from companion import frames
+
+from companion.core import safety
+from companion.config import VehicleConfig
+from companion.core.control import make_controller
+from companion.core.control.allocation import to_actuator_setpoint, to_attitude_setpoint, to_joint_command
+from companion.core.control.hover_thrust import HoverThrustEstimator
+from companion.errors import DeviceError, InputRejected, PreflightError
+from companion.core.estimation import PoseVerdict, StateEstimator
+from companion.runtime.loop import FixedRateLoop, LoopStats
+from companion.ports import ArmActuator, Clock, FlightLink, PoseSource, SpoolMotor
+from companion.core.release import OpeningRoutine
+from companion.core.metrics import rms_per_dof
+from companion.core.safety import Failsafe, FailsafeMachine
+from companion.types import AttitudeSetpoint, FlightMode, OutputMode, PoseSample, Reference, StateEstimate, VehicleTelemetry
 
 MOCAP_FORWARD_HZ = 50.0  # ODOMETRY to PX4 at 30–50 Hz [SRC: reference/mavlink-px4.md]
 MOCAP_FORWARD_SLACK_S = 0.001  # a tick up to 1 ms early still forwards (loop jitter; the link allows as much)

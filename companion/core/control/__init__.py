@@ -17,12 +17,12 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..config import VehicleConfig
-from ..errors import field_error
-from .adaptive import AdaptiveController
-from .allocation import ControlOutput
-from .asmc import AsmcController
-from .pid import PidController
+from companion.config import VehicleConfig
+from companion.errors import field_error
+from companion.core.control.adaptive import AdaptiveController
+from companion.core.control.allocation import ControlOutput
+from companion.core.control.asmc import AsmcController
+from companion.core.control.pid import PidController
 
 CONTROLLERS = {"adaptive": AdaptiveController, "asmc": AsmcController, "pid": PidController}
 

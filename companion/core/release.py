@@ -53,8 +53,8 @@ import math
 from dataclasses import dataclass
 from statistics import median
 
-from .config import GripperConfig
-from .types import SpoolState
+from companion.config import GripperConfig
+from companion.types import SpoolState
 
 # Jrk G2 error bits [SRC: jrk_protocol.h], as SpoolState.error_flags carries them.
 JRK_NO_POWER, JRK_MOTOR_DRIVER = 1 << 1, 1 << 2

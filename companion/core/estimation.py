@@ -54,9 +54,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import frames
-from .config import SafetyConfig
-from .types import ImuSample, JointState, PoseSample, StateEstimate
+from companion import frames
+from companion.config import SafetyConfig
+from companion.types import ImuSample, JointState, PoseSample, StateEstimate
 
 _HISTORY_S = 0.25  # longest mocap latency that is replayed; older frames are applied as of now
 # χ²(3) quantile at 1 − 10⁻⁶: one false rejection per 2.3 h of 120 Hz frames if the noise model held

@@ -46,8 +46,8 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from .errors import AerograspError, LogError, field_error
-from .types import Event, Reference, StateEstimate
+from companion.errors import AerograspError, LogError, field_error
+from companion.types import Event, Reference, StateEstimate
 
 LIBRARY = "aerograsp"
 RUN_METADATA = "run"

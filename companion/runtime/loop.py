@@ -17,7 +17,7 @@ import time
 from dataclasses import dataclass
 from typing import Awaitable, Callable
 
-from .ports import Clock
+from companion.ports import Clock
 
 
 class WallClock:

@@ -1,0 +1,1 @@
+"""The application: CLI, daemon, reports and the composition root."""
