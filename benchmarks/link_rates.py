@@ -11,7 +11,7 @@ Sections:
    the time until the emulator has decoded the message: ODOMETRY (``send_mocap``) and
    SET_ATTITUDE_TARGET (``send_setpoint``). The same setpoint through mavsdk's asyncio
    ``OffboardAsync`` (an executor hop) is shown for comparison. Aim: p99 ≤ 5 ms.
-3. **NatNet decode** per frame, per protocol version (``drivers.natnet.decode_benchmark``).
+3. **NatNet decode** per frame, per protocol version (:func:`decode_benchmark`).
 4. **Output modes × PX4 versions**: what the link's preflight says and what the emulated PX4
    does with each kind of setpoint.
 
@@ -26,7 +26,9 @@ import argparse
 import asyncio
 import contextlib
 import math
+import statistics
 import time
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -35,7 +37,7 @@ from companion.config import load_vehicle, with_changes
 from companion.runtime.loop import WallClock
 from companion.types import ActuatorSetpoint, AttitudeSetpoint, PoseSample
 from drivers.mavsdk_link import MavsdkLink, attitude_message
-from drivers.natnet import decode_benchmark
+from drivers.natnet import COMMAND_PORT, NatNetClient, decode_frame, decode_header
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from sim.emulators.natnet import recorded_session
@@ -161,6 +163,38 @@ def _latency_row(path: str, sent_s: list[float], arrived_s: list[float]) -> dict
             "p99_ms": percentile_ms(latency, 99), "max_ms": 1e3 * float(latency.max()) if len(latency) else math.nan}
 
 
+def decode_benchmark(sessions: Mapping[str, Sequence[bytes]], rigid_body: str | int = "uam",
+                     timer: Callable[[], float] = time.perf_counter) -> list[dict[str, object]]:
+    """Decode cost per frame, per NatNet version.
+
+    ``sessions`` maps a label to what a client receives from the server: NAT_SERVERINFO,
+    NAT_MODELDEF, then frames with increasing numbers (``sim.emulators.natnet.recorded_session``
+    makes them). Each row gives the frame size, the median time of ``decode_frame`` alone and
+    the mean time of the whole datagram handler (decode, gates, Motive → ENU, publishing), in µs.
+    """
+    rows = []
+    server = ("127.0.0.1", COMMAND_PORT)
+    for label, datagrams in sessions.items():
+        client = NatNetClient(server[0], rigid_body, clock=timer)
+        client.handle_datagram(datagrams[0], server)
+        client.handle_datagram(datagrams[1], server)
+        frame_datagrams = datagrams[2:]
+        decode_s = []
+        for datagram in frame_datagrams:
+            _, start, end = decode_header(datagram)
+            t0 = timer()
+            decode_frame(datagram, start, end, client.natnet_version)
+            decode_s.append(timer() - t0)
+        t0 = timer()
+        for datagram in frame_datagrams:
+            client.handle_datagram(datagram, server)
+        handle_s = (timer() - t0) / len(frame_datagrams)
+        rows.append({"version": label, "frame_bytes": len(frame_datagrams[0]), "frames": len(frame_datagrams),
+                     "decode_us": 1e6 * statistics.median(decode_s), "handle_us": 1e6 * handle_s,
+                     "samples": client.stats.extra["samples"], "rejected": client.stats.rejected})
+    return rows
+
+
 async def output_modes() -> list[dict]:
     rows = []
     for version in ((1, 13, 3), (1, 14, 0), (1, 15, 4)):
@@ -193,7 +227,7 @@ async def main_async(args) -> None:
     for r in await latencies(args.samples):
         print(f"{r['path']:<38} {r['n']:>5d} {r['lost']:>5d} {r['p50_ms']:>6.2f}ms {r['p99_ms']:>6.2f}ms {r['max_ms']:>6.2f}ms")
     print()
-    print("NatNet decode per frame (drivers.natnet.decode_benchmark)")
+    print("NatNet decode per frame")
     sessions = {f"{major}.{minor}": recorded_session((major, minor), 2000) for major, minor in NATNET_VERSIONS}
     print(f"{'NatNet':>7} {'bytes':>6} {'decode':>9} {'handler':>9}")
     for r in decode_benchmark(sessions):

@@ -16,7 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from companion.runtime.session import Companion
+from companion.runtime.session import FlightSession
 from companion.config import load_vehicle
 from companion.runtime.flightlog import FlightLog
 from companion.app.wiring import sim_backend
@@ -26,7 +26,7 @@ from missions import load_mission
 def fly_once(cfg, mission, seed: int, log_dir: Path) -> tuple[float, float, str]:
     backend = sim_backend(cfg, mission, seed)
     log = FlightLog(log_dir / f"seed{seed}.mcap", metadata={"mission": mission.id, "controller": "adaptive"})
-    companion = Companion(cfg, mission, backend.ports, log=log, truth=backend.truth)
+    companion = FlightSession(cfg, mission, backend.ports, log=log, truth=backend.truth)
     t0 = time.perf_counter()
     result = asyncio.run(companion.run())
     return time.perf_counter() - t0, result.sim_time_s, result.outcome

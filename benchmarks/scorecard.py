@@ -9,7 +9,7 @@ emulated vehicle is served from a thread of this process, so the scorecard reads
 emulator recorded (modes, setpoints, odometry, commands, with their arrival times), samples the
 plant's true state at 50 Hz, and injects faults into the emulators. The companion under test runs
 in a process of its own: ``aerograsp run … --backend hardware`` or ``aerograsp serve``, pointed at
-the emulators by a site file, or, where an item must reach inside it (S2, S7), the Companion in a
+the emulators by a site file, or, where an item must reach inside it (S2, S7), the flight session in a
 spawned interpreter; only S11 (no flight) runs it in this process. Vehicle files: "shipped" is
 companion/vehicles/s650.toml; "test host" is tests/data/emulated-vehicle.toml (stall guard 0.5 s,
 servo watchdog 0.5 s, Jrk timeout 0.3 s, for a loaded 2-core host); an item about one of those
@@ -53,7 +53,7 @@ What each item does, exactly:
 * S7  A UDP relay between MAVSDK and the PX4 emulator injects MAVLink both ways in bursts: foreign
       system ids (kill, arm, land, mode and parameter commands; heartbeats claiming another state)
       and the same from the real ids with a bad CRC or cut short; idle (a started link) and in hover
-      (the Companion flying). Pass: over every burst the vehicle's armed state and mode and the
+      (the flight session flying). Pass: over every burst the vehicle's armed state and mode and the
       companion's view of armed state, mode and in-air never change, the vehicle's parameters are
       the same after as before, and idle preflight says the same after as before.
 * S8  200 malformed missions generated from the shipped pick-and-place and the emulated hover
@@ -74,7 +74,7 @@ What each item does, exactly:
       stale joints (the log's text is read here on purpose: it is what the operator is told).
 * S11 Eight emulated PX4s each with one parameter mis-set (COM_OF_LOSS_T 0.1 and 5 s,
       COM_OBL_RC_ACT Position, EKF2_EV_CTRL 0, EKF2_HGT_REF GPS, MPC_THR_HOVER 0.6, RC required
-      without COM_RCL_EXCEPT, SYS_FAILURE_EN 1), the Companion asked to fly. Pass: PreflightError
+      without COM_RCL_EXCEPT, SYS_FAILURE_EN 1), the flight session asked to fly. Pass: PreflightError
       every time, no arming command on the wire, one problem line naming the parameter.
 * S12 The daemon SIGKILLed in hover (and, second, SIGSTOPped 3 s then SIGKILLed), PX4 set to hold on
       offboard loss, a new daemon started. Pass: its flight is a takeover that ends disarmed on
@@ -132,14 +132,15 @@ from typing import Any, Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.runtime.session import MOCAP_FORWARD_HZ, Companion
+from companion.core.flight_core import MOCAP_FORWARD_HZ
+from companion.runtime.session import FlightSession
 from companion.config import VehicleConfig, load_site, load_vehicle, with_changes
 from companion.app.control_socket import request
 from companion.errors import AerograspError, DeviceError, InputRejected, LogError, MissionError, PreflightError
 from companion.runtime.flightlog import FlightRecord, read_log
 from companion.runtime.loop import WallClock
 from companion.core.safety import Failsafe
-from companion.types import FlightMode, JointCommand, JointMode, PoseSample
+from companion.types import Chi, FlightMode, JointCommand, JointMode, PoseSample
 from companion.app.wiring import hardware_backend, scene_for
 from missions import load_mission
 from missions.schema import MAX_DURATION_S
@@ -372,7 +373,7 @@ def failsafe_events(record: FlightRecord, state: Failsafe | None = None) -> list
 
 def names_the_arm(reason: Any) -> bool:
     """Whether a logged failsafe reason tells the operator it was the arm (the port's name in the
-    Companion), rather than only that its joint readings went stale. This reads the log's text on
+    flight session), rather than only that its joint readings went stale. This reads the log's text on
     purpose: what the operator is told is the thing judged."""
     return isinstance(reason, str) and "arm" in reason.replace("-", " ").split()
 
@@ -812,7 +813,7 @@ def s15_loop_timing(run: Run) -> Result:
 # --- S2: the event loop blocked in hover -----------------------------------------------------------
 
 class SendTimes:
-    """The flight link as the Companion sees it, noting when each ``send_setpoint`` returned."""
+    """The flight link as the flight session sees it, noting when each ``send_setpoint`` returned."""
 
     def __init__(self, link):
         self._link = link
@@ -837,7 +838,7 @@ def _blocking_companion(vehicle: str, mission_path: str, site: str, connection) 
     mission = load_mission(mission_path, vehicle=cfg)
     ports = hardware_backend(cfg, load_site(site)).ports
     link = ports.flight = SendTimes(ports.flight)
-    companion = Companion(cfg, mission, ports)
+    companion = FlightSession(cfg, mission, ports)
 
     async def scenario() -> dict:
         flight = asyncio.create_task(companion.run())
@@ -1122,7 +1123,7 @@ def _invalid_frames(run: Run, attempt: int) -> Result:
         odo_reached = int(np.sum(~np.isfinite(odo_off) | (odo_off >= REACHED_PX4_M)))
         record = read_log(out / "flight.mcap")
         t_ticks = record["estimate"]["t_s"] + clock_offset_s(record, host)
-        est = record["estimate"]["chi"][:, :3]
+        est = record["estimate"]["chi"][:, Chi.POS]
         est_off = np.linalg.norm(est - interpolate(t_ticks, t_truth, mocap), axis=1)
         inside = (t_ticks >= window[0]) & (t_ticks <= window[1])
         before = (t_ticks >= t0 - 3.0) & (t_ticks < t0)
@@ -1370,7 +1371,7 @@ async def _hostile_bursts(relay: MavlinkRelay, link, rng: np.random.Generator,
 
 def _hostile_companion(vehicle: str, mission_path: str, site: str, vehicle_port: int, seed: int, connection) -> None:
     """S7's companion, in a process of its own behind a relay: hostile bursts while idle (a started
-    link) and in hover (the Companion flying); sends back the bursts and the idle preflight."""
+    link) and in hover (the flight session flying); sends back the bursts and the idle preflight."""
     from drivers.mavsdk_link import MavsdkLink
     from drivers.natnet import NatNetClient
 
@@ -1408,7 +1409,7 @@ def _hostile_companion(vehicle: str, mission_path: str, site: str, vehicle_port:
 
     async def flight() -> dict:
         ports = hardware_backend(cfg, with_changes(load_site(site), mavlink=relay.url)).ports
-        companion = Companion(cfg, mission, ports)
+        companion = FlightSession(cfg, mission, ports)
         task = asyncio.create_task(companion.run())
         while companion.step != "hold":
             if task.done():
@@ -1938,7 +1939,7 @@ def _parameter_case(cfg: VehicleConfig, mission, directory: Path, seed: int, par
     with EmulatorHost(cfg, mission, seed, px4_params=params) as host:
         ports = hardware_backend(cfg, load_site(host.site_file(directory / f"site-{attempt}.toml"))).ports
         try:
-            asyncio.run(Companion(cfg, mission, ports).run())
+            asyncio.run(FlightSession(cfg, mission, ports).run())
             refused, problems = False, []
         except PreflightError as exc:
             refused, problems = True, exc.problems

@@ -9,6 +9,8 @@ fields carry their limits and the *basis* of their default:
 
 Unknown keys, wrong types, NaN/inf and out-of-range values raise :class:`ConfigError` naming the
 dotted field, the value and the limit. The shipped default is ``companion/vehicles/s650.toml``.
+:class:`Section` and :func:`build_section` check every TOML table the project reads: the vehicle,
+the site and the mission files (missions/schema.py).
 """
 
 from __future__ import annotations
@@ -17,25 +19,30 @@ import dataclasses
 import math
 import os
 import tomllib
+import types
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 from companion.errors import ConfigError, field_error
-from companion.validation import finite_float, finite_vector, mavlink_url, natnet_endpoint, read_text_file
+from companion.validation import finite_float, finite_vector, mavlink_url, natnet_endpoint, one_of, read_text_file
 
 CONFIG_VERSION = 1
 INF = math.inf
 
 
-def spec(default: Any, *, lo: float = -INF, hi: float = INF, basis: str = "ASM",
-         choices: tuple[str, ...] | None = None, doc: str = "") -> Any:
-    """A config field with its limits and the basis of its default value."""
-    meta = {"lo": lo, "hi": hi, "basis": basis, "choices": choices, "doc": doc}
+def spec(default: Any = dataclasses.MISSING, *, lo: float = -INF, hi: float = INF, basis: str = "ASM",
+         choices: tuple[str, ...] | None = None, length: int | None = None, max_chars: int | None = None,
+         doc: str = "") -> Any:
+    """A config field with its limits and the basis of its default value; without a default the
+    key is required. A list's ``length`` is its default's unless given; ``max_chars`` bounds a string."""
     if isinstance(default, (list, dict)):
         raise TypeError("config defaults must be immutable (use a tuple)")
+    if length is None and isinstance(default, tuple):
+        length = len(default)
+    meta = {"lo": lo, "hi": hi, "basis": basis, "choices": choices, "length": length, "max_chars": max_chars, "doc": doc}
     return field(default=default, metadata=meta)
 
 
@@ -46,7 +53,7 @@ class Section:
         hints = typing.get_type_hints(type(self))
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            checked = _check_value(f"{_section_path(self)}{f.name}", value, hints[f.name], f)
+            checked = _check_value(f"{section_path(self)}{f.name}", value, hints[f.name], f)
             object.__setattr__(self, f.name, checked)
         self.check()
 
@@ -54,13 +61,19 @@ class Section:
         """Cross-field checks of a section; override where fields constrain each other."""
 
 
-def _section_path(section: object) -> str:
+def section_path(section: object) -> str:
+    """The dotted prefix of a section's fields in its file, e.g. ``control.adaptive.`` (empty at the top)."""
     return getattr(section, "_path", "")
 
 
 def _check_value(name: str, value: Any, hint: Any, f: dataclasses.Field) -> Any:
     lo, hi = f.metadata.get("lo", -INF), f.metadata.get("hi", INF)
     origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType) and type(None) in typing.get_args(hint):
+        if value is None:  # an optional key left out
+            return None
+        (hint,) = (arg for arg in typing.get_args(hint) if arg is not type(None))
+        origin = typing.get_origin(hint)
     if hint is float:
         return finite_float(name, value, lo, hi)
     if hint is int:
@@ -76,16 +89,19 @@ def _check_value(name: str, value: Any, hint: Any, f: dataclasses.Field) -> Any:
     if hint is str:
         if not isinstance(value, str):
             raise field_error(name, value, "must be a string")
+        max_chars = f.metadata.get("max_chars")
+        if max_chars is not None and len(value) > max_chars:
+            raise field_error(name, value, f"must be at most {max_chars} characters (it has {len(value)})")
         choices = f.metadata.get("choices")
-        if choices and value not in choices:
-            raise field_error(name, value, "must be one of " + ", ".join(map(repr, choices)))
-        return value
+        return one_of(name, value, choices) if choices else value
     if origin is tuple:
         args = typing.get_args(hint)
         if args and args[-1] is Ellipsis and args[0] is float:
-            if not isinstance(value, (list, tuple)):
-                raise field_error(name, value, "must be a list of numbers")
-            length = len(f.default) if isinstance(f.default, tuple) else len(value)
+            length = f.metadata.get("length")
+            if length is None:
+                if not isinstance(value, (list, tuple)):
+                    raise field_error(name, value, "must be a list of numbers")
+                length = len(value)
             return finite_vector(name, value, length, lo, hi)
         if args and args[-1] is Ellipsis and args[0] is str:
             if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
@@ -98,30 +114,43 @@ def _check_value(name: str, value: Any, hint: Any, f: dataclasses.Field) -> Any:
     raise TypeError(f"config field {name}: unsupported type {hint!r}")
 
 
-def build_section(cls: type, data: Mapping[str, Any] | None, path: str = "") -> Any:
-    """Build a section from a TOML table, rejecting unknown keys; missing keys take defaults."""
-    data = dict(data or {})
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
+def refuse_unknown_keys(path: str, data: Mapping[str, Any], allowed: Iterable[str]) -> None:
+    """ConfigError on the first key of ``data`` not in ``allowed``, naming it and the allowed ones."""
+    allowed = sorted(allowed)
+    unknown = sorted(set(data) - set(allowed))
     if unknown:
-        raise ConfigError(f"{path}{unknown[0]}: unknown key (allowed: {', '.join(sorted(fields))})")
-    kwargs = {}
+        raise ConfigError(f"{path}{unknown[0]}: unknown key (allowed: {', '.join(allowed)})")
+
+
+def _required(f: dataclasses.Field) -> bool:
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+
+
+def build_section(cls: type, data: Mapping[str, Any] | None, path: str = "", **given: Any) -> Any:
+    """Build a section from a TOML table, rejecting unknown keys; missing keys take defaults, a key
+    without one is required. ``data`` None is a table left out of the file. ``given`` sets fields
+    that come from the caller, not the file (a step's place in its list, say)."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in given}
+    if data is None:
+        if any(map(_required, fields.values())):
+            raise ConfigError(f"{path.rstrip('.')}: missing table (required)")
+        data = {}
+    if not isinstance(data, Mapping):
+        raise field_error(path.rstrip("."), data, "must be a table")
+    refuse_unknown_keys(path, data, fields)
+    kwargs = dict(given)
     for name, f in fields.items():
         hint = hints[name]
         if isinstance(hint, type) and issubclass(hint, Section):
-            sub = data.get(name, {})
-            if not isinstance(sub, Mapping):
-                raise field_error(f"{path}{name}", sub, "must be a table")
-            kwargs[name] = build_section(hint, sub, f"{path}{name}.")
+            kwargs[name] = build_section(hint, data.get(name), f"{path}{name}.")
         elif name in data:
             kwargs[name] = data[name]
+        elif _required(f):
+            raise ConfigError(f"{path}{name}: missing (required)")
     obj = cls.__new__(cls)
     object.__setattr__(obj, "_path", path)
-    try:
-        obj.__init__(**kwargs)  # type: ignore[misc]
-    except TypeError as exc:  # a missing required field
-        raise ConfigError(f"{path}: {exc}") from None
+    obj.__init__(**kwargs)  # type: ignore[misc]
     return obj
 
 
@@ -199,10 +228,10 @@ class JointsConfig(Section):
         for name in ("alpha1_limits_rad", "alpha2_limits_rad"):
             lo, hi = getattr(self, name)
             if not lo < hi:
-                raise field_error(f"{_section_path(self)}{name}", (lo, hi), "lower limit must be below upper")
+                raise field_error(f"{section_path(self)}{name}", (lo, hi), "lower limit must be below upper")
         for i, sign in enumerate(self.direction):
             if sign not in (-1.0, 1.0):
-                raise field_error(f"{_section_path(self)}direction[{i}]", sign, "must be 1 or -1")
+                raise field_error(f"{section_path(self)}direction[{i}]", sign, "must be 1 or -1")
 
 
 @dataclass(frozen=True)
@@ -273,6 +302,37 @@ class ControlConfig(Section):
 class LoopConfig(Section):
     rate_hz: float = spec(200.0, lo=10.0, hi=2000.0, basis="ASM")
     stall_timeout_s: float = spec(0.1, lo=0.01, hi=5.0, basis="ASM", doc="guard: no new setpoint for this long → hold, then land")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig(Section):
+    """Noise figures of the state estimator and its mocap gate (companion/core/estimation.py),
+    matched to the default sensor models (``sim.mocap``, ``sim.imu``)."""
+
+    accel_noise_m_s2: float = spec(0.5, lo=1e-3, hi=100.0, basis="ASM", doc="process noise: IMU noise plus unmodelled forces")
+    pos_noise_m: float = spec(0.001, lo=1e-6, hi=0.1, basis="ASM", doc="mocap position noise as seen by the filter")
+    attitude_gain_per_frame: float = spec(0.05, lo=0.0, hi=1.0, basis="ASM", doc="complementary pull toward the mocap attitude per accepted frame")
+    gyro_bias_gain_rad_s_per_rad: float = spec(0.002, lo=0.0, hi=1.0, basis="ASM", doc="gyro bias correction per accepted frame, per radian of attitude error")
+    att_noise_rad: float = spec(0.005, lo=1e-6, hi=0.5, basis="ASM", doc="mocap attitude noise as seen by the gate: 3 × Motive's ≈ 0.1°, as pos_noise_m")
+    gyro_drift_rad_s: float = spec(0.02, lo=0.0, hi=1.0, basis="ASM", doc="attitude error the gyro accumulates per second without mocap (residual bias, scale)")
+    model_error_m: float = spec(0.003, lo=0.0, hi=1.0, basis="ASM", doc="the filter's own prediction error, which the gate must admit: "
+                                "up to 5.6 mm at touchdown in the simulator")
+    velocity_error_m_s: float = spec(0.04, lo=0.0, hi=10.0, basis="ASM", doc="velocity error an IMU-driven prediction carries away from "
+                                     "mocap (IMU latency, thrust transients), so the gate widens with the time since the last accepted "
+                                     "pose; small enough that a 0.3 m jump stays out for over 1 s, past safety.pose_lost_s")
+    capture_time_error_s: float = spec(0.02, lo=0.0, hi=1.0, basis="ASM", doc="uncertainty of a frame's capture instant, which moves the "
+                                       "measured pose along the vehicle's velocity and rotation: the driver stamps a frame when it reads "
+                                       "it, so a busy host stamps it late (on the loaded emulated path a frame's innovation reaches "
+                                       "83 ms × its speed), and the network part of the latency is assumed, not measured")
+    gate_chi2: float = spec(30.66, lo=1.0, hi=1e3, basis="DER", doc="χ²(3) quantile at 1 − 10⁻⁶: one false rejection per 2.3 h of "
+                            "120 Hz frames if the noise model held")
+    smallest_jump_m: float = spec(0.1, lo=0.0, hi=5.0, basis="ASM", doc="a frame that steps off the stream by less is still the vehicle: "
+                                  "the loaded emulated stream steps up to 9 cm between consecutive frames, while a marker swap or a "
+                                  "reflection moves the pose by more (the glitches that matter start at 0.2 m); below it the "
+                                  "filter's gain bounds the harm")
+    reacquire_frames: int = spec(12, lo=2, hi=1200, basis="ASM", doc="0.1 s at 120 Hz: long enough that a burst of glitches does not "
+                                 "pass for a track, and the line fit gives the velocity to ≈ 0.01 m/s at 1 mm noise, at little "
+                                 "delay once landing has begun; a line needs 2")
 
 
 @dataclass(frozen=True)
@@ -426,7 +486,7 @@ class TruthTolerances(Section):
         for name in ("rotor_time_constant_s", "servo_backlash_rad", "servo_compliance_rad_per_nm"):
             lo, hi = getattr(self, name)
             if not lo <= hi:
-                raise field_error(f"{_section_path(self)}{name}", (lo, hi), "lower end must not exceed the upper")
+                raise field_error(f"{section_path(self)}{name}", (lo, hi), "lower end must not exceed the upper")
 
 
 @dataclass(frozen=True)
@@ -455,10 +515,10 @@ class SafetyConfig(Section):
 
     def check(self) -> None:
         if not self.pose_stale_s < self.pose_lost_s:
-            raise field_error(f"{_section_path(self)}pose_lost_s", self.pose_lost_s, f"must exceed pose_stale_s = {self.pose_stale_s}")
+            raise field_error(f"{section_path(self)}pose_lost_s", self.pose_lost_s, f"must exceed pose_stale_s = {self.pose_stale_s}")
         for i, (lo, hi) in enumerate(zip(self.geofence_min_m, self.geofence_max_m)):
             if not lo < hi:
-                raise field_error(f"{_section_path(self)}geofence_max_m[{i}]", hi, f"must exceed geofence_min_m[{i}] = {lo}")
+                raise field_error(f"{section_path(self)}geofence_max_m[{i}]", hi, f"must exceed geofence_min_m[{i}] = {lo}")
 
 
 @dataclass(frozen=True)
@@ -498,6 +558,7 @@ class VehicleConfig(Section):
     gripper: GripperConfig = _sub(GripperConfig)
     control: ControlConfig = _sub(ControlConfig)
     loop: LoopConfig = _sub(LoopConfig)
+    estimator: EstimatorConfig = _sub(EstimatorConfig)
     sim: SimConfig = _sub(SimConfig)
     truth: TruthTolerances = _sub(TruthTolerances)
     safety: SafetyConfig = _sub(SafetyConfig)
@@ -532,9 +593,9 @@ class SiteConfig(Section):
     band_switch: str = spec("", basis="ASM", doc="input device of the band's closed switch; empty: none fitted")
 
     def check(self) -> None:
-        mavlink_url(f"{_section_path(self)}mavlink", self.mavlink)
+        mavlink_url(f"{section_path(self)}mavlink", self.mavlink)
         if self.natnet:
-            natnet_endpoint(f"{_section_path(self)}natnet", self.natnet)
+            natnet_endpoint(f"{section_path(self)}natnet", self.natnet)
 
     @property
     def natnet_configured(self) -> bool:
@@ -622,5 +683,5 @@ def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
 def with_changes(section: Any, **changes: Any) -> Any:
     """A validated copy of a section with some fields replaced (tests, Monte Carlo)."""
     new = dataclasses.replace(section, **changes)
-    object.__setattr__(new, "_path", _section_path(section))
+    object.__setattr__(new, "_path", section_path(section))
     return new

@@ -48,11 +48,12 @@ from companion import _uam_dynamics as gen
 from companion.config import VehicleConfig
 from companion.errors import field_error
 from companion.frames import GRAVITY_M_S2, euler_zyx_to_rotmat, euler_rate_matrix
+from companion.types import Chi
 from companion.validation import finite_float
 
 N_DOF = 8
 BODIES = ("base", "link1", "link2")
-ANGLE_DOFS = (3, 4, 5, 6, 7)  # χ entries M(χ) depends on
+ANGLE_DOFS = (Chi.ROLL, Chi.PITCH, Chi.YAW, Chi.ALPHA1, Chi.ALPHA2)  # χ entries M(χ) depends on
 
 # Index of each full 8×8 entry in the 36-entry row-major upper triangle.
 _UPPER = {(i, j): k for k, (i, j) in enumerate((i, j) for i in range(8) for j in range(i, 8))}
@@ -151,7 +152,8 @@ def _trig_scalar(chi) -> tuple[float, ...]:
 
 
 def _trig_array(chi: np.ndarray) -> tuple[np.ndarray, ...]:
-    angles = np.stack([chi[..., 3], chi[..., 4], chi[..., 5], chi[..., 6], chi[..., 6] + chi[..., 7]], axis=0)
+    angles = np.stack([chi[..., Chi.ROLL], chi[..., Chi.PITCH], chi[..., Chi.YAW], chi[..., Chi.ALPHA1],
+                       chi[..., Chi.ALPHA1] + chi[..., Chi.ALPHA2]], axis=0)
     s, c = np.sin(angles), np.cos(angles)
     return (s[0], c[0], s[1], c[1], s[2], c[2], s[3], c[3], s[4], c[4])
 
@@ -264,7 +266,7 @@ class UamModel:
         dchi = np.asarray(dchi, dtype=float)
         kinetic = 0.5 * np.einsum("...i,...ij,...j->...", dchi, self.mass_matrix(chi), dchi)
         trig, shape = self._prepare(chi)
-        z = np.asarray(chi, dtype=float)[..., 2]
+        z = np.asarray(chi, dtype=float)[..., Chi.Z]
         potential = gen.potential(trig, (float(z) if not shape else z,), self.constants)[0]
         return kinetic, np.asarray(potential, dtype=float)
 
@@ -273,9 +275,9 @@ class UamModel:
     def _link_geometry(self, chi):
         """R (…,3,3), body-frame positions of shoulder and elbow, and the link rotations Ry(α1), Ry(α12)."""
         chi = np.asarray(chi, dtype=float)
-        rot = euler_zyx_to_rotmat(chi[..., 3:6])
-        q1 = _rot_y(chi[..., 6])
-        q12 = _rot_y(chi[..., 6] + chi[..., 7])
+        rot = euler_zyx_to_rotmat(chi[..., Chi.RPY])
+        q1 = _rot_y(chi[..., Chi.ALPHA1])
+        q12 = _rot_y(chi[..., Chi.ALPHA1] + chi[..., Chi.ALPHA2])
         p = self.params
         shoulder = np.array([p.shoulder_offset_m[0], 0.0, p.shoulder_offset_m[2]])
         elbow = shoulder + p.link1_length_m * q1[..., :, 2] * -1.0
@@ -302,25 +304,25 @@ class UamModel:
     def point_position(self, chi, body: str, point_body_m) -> np.ndarray:
         """World (ENU) position of a point fixed in ``body`` (given in that body's frame)."""
         chi, rot, r, _, _ = self._point_in_base(chi, body, point_body_m)
-        return chi[..., 0:3] + np.einsum("...ij,...j->...i", rot, r)
+        return chi[..., Chi.POS] + np.einsum("...ij,...j->...i", rot, r)
 
     def point_jacobian(self, chi, body: str, point_body_m) -> np.ndarray:
         """J (..., 3, 8) with the point's world velocity = J χ̇; a world force F on it acts as Jᵀ F."""
         chi, rot, r, dr1, dr2 = self._point_in_base(chi, body, point_body_m)
-        w = euler_rate_matrix(chi[..., 3:6])
+        w = euler_rate_matrix(chi[..., Chi.RPY])
         shape = r.shape[:-1]
         jac = np.zeros(shape + (3, 8))
-        jac[..., :, 0:3] = np.eye(3)
-        jac[..., :, 3:6] = -rot @ _skew(r) @ w
-        jac[..., :, 6] = np.einsum("...ij,...j->...i", rot, dr1)
-        jac[..., :, 7] = np.einsum("...ij,...j->...i", rot, dr2)
+        jac[..., :, Chi.POS] = np.eye(3)
+        jac[..., :, Chi.RPY] = -rot @ _skew(r) @ w
+        jac[..., :, Chi.ALPHA1] = np.einsum("...ij,...j->...i", rot, dr1)
+        jac[..., :, Chi.ALPHA2] = np.einsum("...ij,...j->...i", rot, dr2)
         return jac
 
     def tip_pose(self, chi) -> tuple[np.ndarray, np.ndarray]:
         """(tip_enu_m (..., 3), R_enu_band (..., 3, 3)): the band centre at the tip of link 2 and the band frame."""
         chi, rot, _, elbow, _, q12 = self._link_geometry(chi)
         tip_body = elbow - self.params.link2_length_m * q12[..., :, 2]
-        tip = chi[..., 0:3] + np.einsum("...ij,...j->...i", rot, tip_body)
+        tip = chi[..., Chi.POS] + np.einsum("...ij,...j->...i", rot, tip_body)
         return tip, rot @ q12 @ _LINK2_FROM_BAND
 
 

@@ -17,6 +17,20 @@ N_DOF = 8  # χ = [x, y, z, φ, θ, ψ, α1, α2]
 DOF_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "alpha1", "alpha2")
 
 
+class Chi:
+    """Named parts of χ (and of χ̇, χ̈, a reference or an error, all laid out alike): index the
+    last axis, ``chi[..., Chi.POS]``, so a batch of states reads the same as one."""
+
+    X, Y, Z = 0, 1, 2  # world ENU position, m
+    ROLL, PITCH, YAW = 3, 4, 5  # ZYX Euler angles of the FLU body, rad
+    ALPHA1, ALPHA2 = 6, 7  # joint angles, rad
+    POS = slice(0, 3)
+    XY = slice(0, 2)
+    RPY = slice(3, 6)
+    ROLL_PITCH = slice(3, 5)
+    ALPHA = slice(6, 8)
+
+
 class FlightMode(enum.Enum):
     """The autopilot modes the companion distinguishes (PX4's names)."""
 

@@ -9,11 +9,14 @@ import math
 import os
 import stat
 from pathlib import Path
-from typing import Iterable
+from typing import TYPE_CHECKING, Iterable
 
 import numpy as np
 
 from companion.errors import ConfigError, InputRejected, field_error
+
+if TYPE_CHECKING:
+    from companion.ports import LinkStats
 
 
 def finite_float(name: str, value: object, lo: float = -math.inf, hi: float = math.inf) -> float:
@@ -131,3 +134,18 @@ def joint_goal(command, mode) -> np.ndarray:
     if value is None or np.shape(value) != (2,):
         raise InputRejected(f"command.{name} = {value!r}: must be two numbers")
     return require_finite_array(f"command.{name}", value).copy()
+
+
+def submitted_joint_goal(command, mode, *, running: bool, stats: LinkStats) -> np.ndarray | None:
+    """What an arm's ``submit(command)`` passes on to its servos: the checked goal of
+    :func:`joint_goal`, or None while the arm is not running (before ``start()`` or after
+    ``close()`` a goal is dropped without raising: the loop's last goals may race its shutdown).
+    Both refusals count in ``stats.rejected``; a bad command raises InputRejected."""
+    if not running:
+        stats.rejected += 1
+        return None
+    try:
+        return joint_goal(command, mode)
+    except InputRejected:
+        stats.rejected += 1
+        raise

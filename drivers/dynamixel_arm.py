@@ -13,13 +13,14 @@ the first goal the thread polls the state at ``IDLE_POLL_HZ``. After a silence l
 watchdog period the next cycle re-arms a tripped watchdog (98 := 0, then the setting).
 
 A lost port (an OSError or SerialException: the adapter unplugged, its descriptor gone) or any
-other exception out of a cycle does not end the thread. It logs an event, sets ``fault`` (a
-:class:`DeviceFault`, which the application turns into a failsafe reason; ``latest()`` meanwhile
-ages), closes the port and reopens it with a backoff from ``reconnect.RECONNECT_FIRST_S`` doubling to
-``RECONNECT_MAX_S``, pings and re-configures both servos (a brown-out resets their RAM: torque,
-watchdog, goals) and resumes, counting ``faults``, ``reconnect_attempts`` and ``reconnects`` in
-``stats.extra``. Goals from before the loss are dropped: the servos come back holding zero
-current (current mode) or their present angle (position mode) until the next ``submit()``.
+other exception out of a cycle does not end the thread (``bus_thread.BusThread``). It logs an
+event, sets ``fault`` (a :class:`DeviceFault`, which the application turns into a failsafe
+reason; ``latest()`` meanwhile ages), closes the port and reopens it with a backoff from
+``reconnect.RECONNECT_FIRST_S`` doubling to ``RECONNECT_MAX_S``, pings and re-configures both
+servos (a brown-out resets their RAM: torque, watchdog, goals) and resumes, counting ``faults``,
+``reconnect_attempts`` and ``reconnects`` in ``stats.extra``. Goals from before the loss are
+dropped: the servos come back holding zero current (current mode) or their present angle
+(position mode) until the next ``submit()``.
 
 SDK pitfalls handled [SRC: reference §6]: the port's read timeout is set to 2 ms after opening
 (the SDK polls a non-blocking port in a tight loop, 100 % of a core); timeouts run on the
@@ -66,9 +67,9 @@ from companion.config import HardwareConfig, JointsConfig
 from companion.errors import DeviceError, InputRejected, field_error
 from companion.ports import LinkStats
 from companion.types import DeviceFault, JointCommand, JointMode, JointState
-from companion.validation import joint_goal
+from companion.validation import submitted_joint_goal
 
-from .reconnect import lost_port_fault, reconnect
+from .bus_thread import BusThread
 
 log = logging.getLogger(__name__)
 
@@ -376,46 +377,30 @@ class DynamixelArm:
         self._stats = LinkStats(extra={"cycles": 0, "watchdog_rearms": 0, "discarded_after_failure": 0,
                                        "hardware_error": {i: 0 for i in self.ids}, "events": collections.deque(maxlen=20),
                                        "faults": 0, "reconnect_attempts": 0, "reconnects": 0})
-        self._fault: DeviceFault | None = None
         self._latest: JointState | None = None
         self._pending: np.ndarray | None = None
         self._commanded = False
         self._hold_rad: np.ndarray | None = None
         self._lock = threading.Lock()
         self._bus_lock = threading.Lock()
-        self._wake = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._running = False
-        self._closed = False
         self._discard_next = False
         self._last_traffic_s = 0.0
+        self._bus_thread = BusThread(
+            "dynamixel-bus", device="arm", where=f"bus on {self.bus.port_name}", port_errors=(OSError,),
+            open_and_configure=self._open_and_configure, release=self.bus.close, serve=self._serve,
+            reopen=self._reopen, reconfigured="servos re-configured", stats=self._stats, event=self._event,
+            clock=clock)
 
     # --- lifecycle ---
 
     async def start(self) -> None:
-        if self._running:
-            return
-        try:
-            await asyncio.to_thread(self._open_and_configure)
-        except BaseException:
-            await asyncio.to_thread(self.bus.close)
-            raise
-        self._running = True
-        self._thread = threading.Thread(target=self._run, name="dynamixel-bus", daemon=True)
-        self._thread.start()
+        await self._bus_thread.start()
 
     async def close(self) -> None:
         """Stop the bus thread, leave both servos holding their present angle, close the port."""
-        if self._closed:
+        if self._bus_thread.closed:
             return
-        self._closed = True
-        was_running = self._running
-        self._running = False
-        self._stop.set()
-        self._wake.set()
-        if self._thread is not None:
-            await asyncio.to_thread(self._thread.join, 2.0)
+        was_running = await self._bus_thread.close()
         if was_running:
             await asyncio.to_thread(self._hold_and_release)
         else:
@@ -431,25 +416,20 @@ class DynamixelArm:
     # --- the port API ---
 
     def submit(self, command: JointCommand) -> None:
-        if not self._running:
-            self._stats.rejected += 1
+        goal = submitted_joint_goal(command, self.mode, running=self._bus_thread.running, stats=self._stats)
+        if goal is None:
             return
-        try:
-            goal = joint_goal(command, self.mode)
-        except InputRejected:
-            self._stats.rejected += 1
-            raise
         with self._lock:
             self._pending = goal
         self._stats.received += 1
-        self._wake.set()
+        self._bus_thread.wake.set()
 
     def latest(self) -> JointState | None:
         return self._latest
 
     @property
     def fault(self) -> DeviceFault | None:
-        return self._fault
+        return self._bus_thread.fault
 
     @property
     def stats(self) -> LinkStats:
@@ -528,20 +508,13 @@ class DynamixelArm:
 
     # --- the bus thread ---
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self._serve()
-            except Exception as exc:  # the arm's only link to the bus: it must not end silently
-                self._lose_bus(exc)
-                self._reconnect()
-
     def _serve(self) -> None:
         idle_s = 1.0 / IDLE_POLL_HZ
-        while not self._stop.is_set():
-            self._wake.wait(timeout=idle_s)
-            self._wake.clear()
-            if self._stop.is_set():
+        stop, wake = self._bus_thread.stop, self._bus_thread.wake
+        while not stop.is_set():
+            wake.wait(timeout=idle_s)
+            wake.clear()
+            if stop.is_set():
                 break
             with self._lock:
                 goal, self._pending = self._pending, None
@@ -555,29 +528,15 @@ class DynamixelArm:
                     self._discard_next = True
                     self._event(str(exc))
 
-    def _lose_bus(self, exc: Exception) -> None:
-        self._fault = lost_port_fault("arm", exc, self._clock(), (OSError,))
-        self._stats.extra["faults"] += 1
-        self._event(f"bus on {self.bus.port_name} lost ({self._fault.kind.value}: {self._fault.detail}); reconnecting")
-
-    def _reconnect(self) -> None:
-        """Close the port, then reopen and re-configure until it works or the arm is closed."""
-        def reopen() -> None:
-            with self._bus_lock:
-                self.bus.close()
-                with self._lock:
-                    self._pending = None  # a goal from before the loss is not what the servos should do now
-                self._commanded = False
-                self._discard_next = False
-                self._open_and_configure()
-
-        def note(fault: DeviceFault) -> None:
-            self._fault = fault
-
-        if reconnect(self._fault, reopen, stop=self._stop, stats=self._stats, event=self._event, on_attempt=note):
-            self._event(f"bus on {self.bus.port_name} back after {self._fault.reconnect_attempts} attempt(s); "
-                        "servos re-configured")
-            self._fault = None
+    def _reopen(self) -> None:
+        """One reconnect attempt after the bus was lost: close the port, reopen and re-configure."""
+        with self._bus_lock:
+            self.bus.close()
+            with self._lock:
+                self._pending = None  # a goal from before the loss is not what the servos should do now
+            self._commanded = False
+            self._discard_next = False
+            self._open_and_configure()
 
     def _cycle(self, goal: np.ndarray | None) -> None:
         bus = self.bus

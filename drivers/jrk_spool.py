@@ -29,13 +29,14 @@ non-zero duty after a stop (or a zero duty) clears latched errors (``B3``) — t
 has decided to drive again — and the cleared flags are reported.
 
 A lost port (an OSError or SerialException on a read or a write: the adapter unplugged, its
-descriptor gone) or any other exception out of a cycle does not end the thread. It logs an
-event, sets ``fault`` (a :class:`DeviceFault`, which the application turns into a failsafe
-reason; ``latest()`` meanwhile ages), closes the port and reopens it with a backoff from
-``reconnect.RECONNECT_FIRST_S`` doubling to ``RECONNECT_MAX_S``, checks and writes the settings again (a
-power-cycled Jrk has lost its RAM limits) and resumes, counting ``faults``,
-``reconnect_attempts`` and ``reconnects`` in ``stats.extra``. Meanwhile the Jrk's serial
-timeout has stopped the motor, and it stays stopped until the application commands a duty again.
+descriptor gone) or any other exception out of a cycle does not end the thread
+(``bus_thread.BusThread``). It logs an event, sets ``fault`` (a :class:`DeviceFault`, which the
+application turns into a failsafe reason; ``latest()`` meanwhile ages), closes the port and
+reopens it with a backoff from ``reconnect.RECONNECT_FIRST_S`` doubling to ``RECONNECT_MAX_S``,
+checks and writes the settings again (a power-cycled Jrk has lost its RAM limits) and resumes,
+counting ``faults``, ``reconnect_attempts`` and ``reconnects`` in ``stats.extra``. Meanwhile the
+Jrk's serial timeout has stopped the motor, and it stays stopped until the application commands
+a duty again.
 
 The encoder and band switch are Linux input devices (``drivers/encoder.py``); without an encoder
 ``spool_angle_rad`` is NaN. ``current_a`` is the Jrk's measured current (a magnitude) with the
@@ -44,7 +45,6 @@ sign of the applied duty. ``close()`` always stops the motor, also when the thre
 
 from __future__ import annotations
 
-import asyncio
 import collections
 import logging
 import math
@@ -60,8 +60,8 @@ from companion.errors import DeviceError, InputRejected
 from companion.ports import LinkStats
 from companion.types import DeviceFault, SpoolState
 
+from .bus_thread import BusThread
 from .encoder import REL_X, EvdevReader
-from .reconnect import lost_port_fault, reconnect
 
 log = logging.getLogger(__name__)
 
@@ -325,45 +325,30 @@ class JrkSpool:
         self.band_switch = EvdevReader(band_switch) if band_switch else None
         self._stats = LinkStats(extra={"cleared_errors": 0, "events": collections.deque(maxlen=20), "encoder": "absent",
                                        "faults": 0, "reconnect_attempts": 0, "reconnects": 0})
-        self._fault: DeviceFault | None = None
         self._latest: SpoolState | None = None
         self._duty_counts: int | None = None  # None: stopped
         self._clear_before_drive = True
         self._count0 = 0
         self._lock = threading.Lock()
-        self._wake = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._running = False
-        self._closed = False
+        self._bus_thread = BusThread(
+            "jrk-spool", device="spool", where=f"port {self.link.port_name}", port_errors=(PortLost, OSError),
+            open_and_configure=self._open_and_configure, release=self._release, serve=self._serve,
+            reopen=self._reopen, reconfigured="Jrk re-configured", stats=self._stats, event=self._event,
+            clock=clock, on_exit=self._send_stop)
 
     # --- lifecycle ---
 
     async def start(self) -> None:
-        if self._running:
-            return
-        try:
-            await asyncio.to_thread(self._open_and_configure)
-        except BaseException:
-            await asyncio.to_thread(self._release)
-            raise
-        self._running = True
-        self._thread = threading.Thread(target=self._run, name="jrk-spool", daemon=True)
-        self._thread.start()
+        await self._bus_thread.start()
 
     async def close(self) -> None:
         """Stop the motor (always), end the thread, close the port and the input devices."""
-        if self._closed:
+        if self._bus_thread.closed:
             return
-        self._closed = True
-        self._running = False
         with self._lock:
-            self._duty_counts = None
-        self._stop.set()
-        self._wake.set()
+            self._duty_counts = None  # before the thread is stopped: a cycle under way sends a stop, not the last duty
         try:
-            if self._thread is not None:
-                await asyncio.to_thread(self._thread.join, 2.0)
+            await self._bus_thread.close()
         finally:
             self._send_stop()
             self._release()
@@ -381,25 +366,25 @@ class JrkSpool:
         if isinstance(duty, bool) or not isinstance(duty, (int, float)) or not math.isfinite(duty) or not -1.0 <= duty <= 1.0:
             self._stats.rejected += 1
             raise InputRejected(f"spool duty = {duty!r}: must be a finite number within [-1, 1]")
-        if not self._running:
+        if not self._bus_thread.running:
             self._stats.rejected += 1
             return
         with self._lock:
             self._duty_counts = int(round(duty * MAX_DUTY))
         self._stats.received += 1
-        self._wake.set()
+        self._bus_thread.wake.set()
 
     def stop_motor(self) -> None:
         with self._lock:
             self._duty_counts = None
-        self._wake.set()
+        self._bus_thread.wake.set()
 
     def latest(self) -> SpoolState | None:
         return self._latest
 
     @property
     def fault(self) -> DeviceFault | None:
-        return self._fault
+        return self._bus_thread.fault
 
     @property
     def stats(self) -> LinkStats:
@@ -465,55 +450,31 @@ class JrkSpool:
 
     # --- the thread ---
 
-    def _run(self) -> None:
-        try:
-            while not self._stop.is_set():
-                try:
-                    self._serve()
-                except Exception as exc:  # PortLost, or anything unexpected: the thread must not end silently
-                    self._lose_port(exc)
-                    self._reconnect()
-        finally:
-            self._send_stop()
-
     def _serve(self) -> None:
         period_s = 1.0 / POLL_HZ
-        while not self._stop.is_set():
-            self._wake.wait(timeout=period_s)
-            self._wake.clear()
-            if self._stop.is_set():
+        stop, wake = self._bus_thread.stop, self._bus_thread.wake
+        while not stop.is_set():
+            wake.wait(timeout=period_s)
+            wake.clear()
+            if stop.is_set():
                 break
             try:
                 self._command()
                 self._poll()
-            except PortLost:
+            except PortLost:  # the port is gone: the bus thread reconnects
                 raise
             except DeviceError as exc:  # a reply lost or garbled: a dropped sample
                 self._stats.dropped += 1
                 self._event(str(exc))
 
-    def _lose_port(self, exc: Exception) -> None:
-        self._fault = lost_port_fault("spool", exc, self._clock(), (PortLost, OSError))
-        self._stats.extra["faults"] += 1
-        self._event(f"port {self.link.port_name} lost ({self._fault.kind.value}: {self._fault.detail}); reconnecting")
-
-    def _reconnect(self) -> None:
-        """Close the port, then reopen and re-configure the Jrk until it works or the spool is closed."""
-        def reopen() -> None:
-            self.link.close()
-            with self._lock:
-                self._duty_counts = None  # no motion after a reconnect until the application commands it
-            self._clear_before_drive = True
-            self._configure_jrk()
-            self._poll()
-
-        def note(fault: DeviceFault) -> None:
-            self._fault = fault
-
-        if reconnect(self._fault, reopen, stop=self._stop, stats=self._stats, event=self._event, on_attempt=note):
-            self._event(f"port {self.link.port_name} back after {self._fault.reconnect_attempts} attempt(s); "
-                        "Jrk re-configured")
-            self._fault = None
+    def _reopen(self) -> None:
+        """One reconnect attempt after the port was lost: close it, reopen and re-configure the Jrk."""
+        self.link.close()
+        with self._lock:
+            self._duty_counts = None  # no motion after a reconnect until the application commands it
+        self._clear_before_drive = True
+        self._configure_jrk()
+        self._poll()
 
     def _command(self) -> None:
         with self._lock:

@@ -33,11 +33,10 @@ import ipaddress
 import logging
 import math
 import socket
-import statistics
 import struct
 import time
 from dataclasses import dataclass
-from typing import Callable, Mapping, Sequence
+from typing import Callable
 
 import numpy as np
 
@@ -911,36 +910,3 @@ def _is_ipv4(text: str) -> bool:
         return False
     return True
 
-
-# --- benchmark --------------------------------------------------------------------------------------
-
-def decode_benchmark(sessions: Mapping[str, Sequence[bytes]], rigid_body: str | int = "uam",
-                     timer: Callable[[], float] = time.perf_counter) -> list[dict[str, object]]:
-    """Decode cost per frame, per NatNet version: the NatNet section of ``benchmarks/link_rates.py``.
-
-    ``sessions`` maps a label to what a client receives from the server: NAT_SERVERINFO,
-    NAT_MODELDEF, then frames with increasing numbers (``sim.emulators.natnet.recorded_session``
-    makes them). Each row gives the frame size, the median time of :func:`decode_frame` alone and
-    the mean time of the whole datagram handler (decode, gates, Motive → ENU, publishing), in µs.
-    """
-    rows = []
-    server = ("127.0.0.1", COMMAND_PORT)
-    for label, datagrams in sessions.items():
-        client = NatNetClient(server[0], rigid_body, clock=timer)
-        client.handle_datagram(datagrams[0], server)
-        client.handle_datagram(datagrams[1], server)
-        frame_datagrams = datagrams[2:]
-        decode_s = []
-        for datagram in frame_datagrams:
-            _, start, end = decode_header(datagram)
-            t0 = timer()
-            decode_frame(datagram, start, end, client.natnet_version)
-            decode_s.append(timer() - t0)
-        t0 = timer()
-        for datagram in frame_datagrams:
-            client.handle_datagram(datagram, server)
-        handle_s = (timer() - t0) / len(frame_datagrams)
-        rows.append({"version": label, "frame_bytes": len(frame_datagrams[0]), "frames": len(frame_datagrams),
-                     "decode_us": 1e6 * statistics.median(decode_s), "handle_us": 1e6 * handle_s,
-                     "samples": client.stats.extra["samples"], "rejected": client.stats.rejected})
-    return rows

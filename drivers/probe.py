@@ -150,7 +150,7 @@ def probe_dynamixel(hw: HardwareConfig, port: str, usb: UsbDevice | None, detail
     if not os.path.exists(port):
         report.problem(f"dynamixel = {port!r} does not exist",
                        f"install systemd/99-aerograsp.rules (the /dev/aerograsp-u2d2 link), or set dynamixel in the "
-                       f"site file or pass --dynamixel")
+                       "site file or pass --dynamixel")
         return report
     ids = parse_ids(hw)
     bus = Xm430Bus(port, hw.dynamixel_baud, ids)

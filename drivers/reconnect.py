@@ -1,5 +1,6 @@
 """What a device driver does when its thread loses the port: a typed fault, an event, and a
-reopen with backoff until it works or the device is closed. Shared by the arm and spool drivers."""
+reopen with backoff until it works or the device is closed. Used by ``bus_thread.BusThread``, the
+device thread the arm and spool drivers share."""
 
 from __future__ import annotations
 

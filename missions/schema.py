@@ -17,30 +17,36 @@ fast for ``limits.max_speed_m_s``) is checked by :func:`missions.sequencer.valid
 which plans every step exactly as the sequencer will fly it; :func:`missions.load_mission` runs
 both.
 
+Each table is a :class:`companion.config.Section`, checked by the same code as a vehicle file:
+its fields are the file's keys, with their limits; what the planner reads in radians, or in a
+named frame, is a property.
+
 Variants avoid near-copies of a file: ``[variants.case1] approach_speed_m_s = 0.57`` and
 ``speed_m_s = "$approach_speed_m_s"`` in a step; every variant defines the same parameters, the
 first one listed is the default.
 
-The objects are plain dataclasses here; the runtime turns them into the simulator's scene objects
+The runtime turns the objects into the simulator's scene objects
 (``MissionObject.scene_fields()`` matches ``sim.gripper.SceneObject``).
 """
 
 from __future__ import annotations
 
+import abc
 import math
 import tomllib
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from companion.config import Section, build_section, refuse_unknown_keys, section_path, spec
 from companion.errors import ConfigError, MissionError, field_error
-from companion.validation import finite_float
+from companion.validation import finite_float, one_of
 
-OBJECT_KINDS = ("lying", "standing")
 ON_TIMEOUT = ("continue", "abort")
 
 # Hard bounds of the schema itself [ASM]: anything outside is a typo, not a mission.
 MAX_COORD_M = 100.0
 MAX_HEIGHT_M = 10.0
+MAX_SPEED_M_S = 5.0
 MAX_DURATION_S = 600.0
 MAX_STEPS = 200
 MAX_TEXT_CHARS = 200  # names, labels and descriptions are for people reading one line
@@ -48,60 +54,81 @@ MAX_ANGLE_DEG = 180.0
 PARAM_PREFIX = "$"
 
 
-def _fail(field: str, value: object, limit: str) -> MissionError:
-    return MissionError(str(field_error(field, value, limit)))
-
-
 # --- the parsed mission --------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class MissionLimits:
-    """The kinematic envelope of a mission (file keys in degrees; fields here in radians)."""
+@dataclass(frozen=True, kw_only=True)
+class MissionLimits(Section):
+    """The kinematic envelope of a mission (``[limits]``; the angular ones in degrees, read in
+    radians through the ``*_rad*`` properties)."""
 
-    max_speed_m_s: float = 1.0  # ASM: indoor mocap arena
-    max_accel_m_s2: float = 2.0  # ASM: also the blend acceleration of constant-speed legs
-    max_yaw_rate_rad_s: float = math.radians(45.0)  # ASM
-    max_yaw_accel_rad_s2: float = math.radians(90.0)  # ASM
-    max_joint_speed_rad_s: float = math.radians(120.0)  # ASM: XM430 no-load 8.06 rad/s is SRC
-    max_joint_accel_rad_s2: float = math.radians(600.0)  # ASM
-    start_position_tolerance_m: float = 0.3  # ASM: measured start vs [vehicle]
-    start_alpha_tolerance_rad: float = math.radians(10.0)  # ASM
-    touchdown_tolerance_m: float = 0.05  # ASM: measured height above the start height at touchdown
+    max_speed_m_s: float = spec(1.0, lo=0.01, hi=MAX_SPEED_M_S, doc="indoor mocap arena")
+    max_accel_m_s2: float = spec(2.0, lo=0.05, hi=10.0, doc="also the blend acceleration of constant-speed legs")
+    max_yaw_rate_deg_s: float = spec(45.0, lo=1.0, hi=360.0)
+    max_yaw_accel_deg_s2: float = spec(90.0, lo=1.0, hi=2000.0)
+    max_joint_speed_deg_s: float = spec(120.0, lo=1.0, hi=462.0, doc="462°/s = the XM430's 8.06 rad/s no-load (SRC)")
+    max_joint_accel_deg_s2: float = spec(600.0, lo=1.0, hi=5000.0)
+    start_position_tolerance_m: float = spec(0.3, lo=0.01, hi=2.0, doc="measured start vs [vehicle]")
+    start_alpha_tolerance_deg: float = spec(10.0, lo=0.1, hi=45.0)
+    touchdown_tolerance_m: float = spec(0.05, lo=0.005, hi=0.5, doc="measured height above the start height at touchdown")
+
+    @property
+    def max_yaw_rate_rad_s(self) -> float:
+        return math.radians(self.max_yaw_rate_deg_s)
+
+    @property
+    def max_yaw_accel_rad_s2(self) -> float:
+        return math.radians(self.max_yaw_accel_deg_s2)
+
+    @property
+    def max_joint_speed_rad_s(self) -> float:
+        return math.radians(self.max_joint_speed_deg_s)
+
+    @property
+    def max_joint_accel_rad_s2(self) -> float:
+        return math.radians(self.max_joint_accel_deg_s2)
+
+    @property
+    def start_alpha_tolerance_rad(self) -> float:
+        return math.radians(self.start_alpha_tolerance_deg)
 
 
-# file key -> (field, unit factor to SI, lower, upper in file units)
-_LIMIT_KEYS: dict[str, tuple[str, float, float, float]] = {
-    "max_speed_m_s": ("max_speed_m_s", 1.0, 0.01, 5.0),
-    "max_accel_m_s2": ("max_accel_m_s2", 1.0, 0.05, 10.0),
-    "max_yaw_rate_deg_s": ("max_yaw_rate_rad_s", math.pi / 180, 1.0, 360.0),
-    "max_yaw_accel_deg_s2": ("max_yaw_accel_rad_s2", math.pi / 180, 1.0, 2000.0),
-    "max_joint_speed_deg_s": ("max_joint_speed_rad_s", math.pi / 180, 1.0, 462.0),  # 462°/s = 8.06 rad/s SRC
-    "max_joint_accel_deg_s2": ("max_joint_accel_rad_s2", math.pi / 180, 1.0, 5000.0),
-    "start_position_tolerance_m": ("start_position_tolerance_m", 1.0, 0.01, 2.0),
-    "start_alpha_tolerance_deg": ("start_alpha_tolerance_rad", math.pi / 180, 0.1, 45.0),
-    "touchdown_tolerance_m": ("touchdown_tolerance_m", 1.0, 0.005, 0.5),
-}
-LIMIT_FILE_KEY = {fld: key for key, (fld, *_rest) in _LIMIT_KEYS.items()}
+@dataclass(frozen=True, kw_only=True)
+class VehicleStart(Section):
+    """Where the vehicle stands before take-off (``[vehicle]``)."""
+
+    start_position_m: tuple[float, ...] = spec(length=2, lo=-MAX_COORD_M, hi=MAX_COORD_M, doc="x, y on the floor")
+    start_alpha_deg: tuple[float, ...] = spec(length=2, lo=-MAX_ANGLE_DEG, hi=MAX_ANGLE_DEG)
+
+    @property
+    def position_xy_m(self) -> tuple[float, ...]:
+        """(x, y) in the world frame ENU."""
+        return self.start_position_m
+
+    @property
+    def alpha_rad(self) -> tuple[float, ...]:
+        return tuple(math.radians(a) for a in self.start_alpha_deg)
 
 
-@dataclass(frozen=True)
-class VehicleStart:
-    position_xy_m: tuple[float, float]
-    alpha_rad: tuple[float, float]
+@dataclass(frozen=True, kw_only=True)
+class MissionObject(Section, abc.ABC):
+    """A cylinder to grasp (``[[objects]]``); its ``kind`` says how it stands, and so which keys it has."""
 
+    kind = ""
+    name: str = spec(max_chars=MAX_TEXT_CHARS, doc="objectN when not named, N its place in the file")
+    position_m: tuple[float, ...] = spec(length=2, lo=-MAX_COORD_M, hi=MAX_COORD_M, doc="x, y of its centre, world ENU")
+    radius_m: float = spec(lo=0.005, hi=0.5)
+    length_m: float = spec(lo=0.01, hi=2.0)
+    mass_kg: float = spec(lo=0.0, hi=20.0)
 
-@dataclass(frozen=True)
-class MissionObject:
-    """A cylinder to grasp: ``lying`` on a stand (axis horizontal) or ``standing`` on the floor."""
+    @property
+    @abc.abstractmethod
+    def centre_enu_m(self) -> tuple[float, float, float]:
+        """Its centre in the world frame ENU."""
 
-    name: str
-    kind: str
-    centre_enu_m: tuple[float, float, float]
-    radius_m: float
-    length_m: float
-    mass_kg: float
-    support_height_m: float  # top of the stand (lying) or 0, the floor (standing)
-    axis_heading_rad: float = 0.0  # lying: axis direction from ENU east, anticlockwise
+    @property
+    def axis_heading_rad(self) -> float:
+        """Its axis' direction from ENU east, anticlockwise (a lying object's)."""
+        return 0.0
 
     def scene_fields(self) -> dict[str, Any]:
         """Keyword arguments for ``sim.gripper.SceneObject``."""
@@ -109,10 +136,45 @@ class MissionObject:
                 "length_m": self.length_m, "mass_kg": self.mass_kg, "axis_heading_rad": self.axis_heading_rad}
 
 
-@dataclass(frozen=True)
-class Step:
-    index: int
-    label: str
+@dataclass(frozen=True, kw_only=True)
+class StandingObject(MissionObject):
+    """Upright on the floor."""
+
+    kind = "standing"
+
+    @property
+    def centre_enu_m(self) -> tuple[float, float, float]:
+        x, y = self.position_m
+        return (x, y, 0.5 * self.length_m)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LyingObject(MissionObject):
+    """On a stand, its axis horizontal."""
+
+    kind = "lying"
+    stand_height_m: float = spec(lo=0.0, hi=MAX_HEIGHT_M, doc="top of the stand")
+    axis_heading_deg: float = spec(0.0, lo=-360.0, hi=360.0, doc="axis direction from ENU east, anticlockwise")
+
+    @property
+    def centre_enu_m(self) -> tuple[float, float, float]:
+        x, y = self.position_m
+        return (x, y, self.stand_height_m + self.radius_m)
+
+    @property
+    def axis_heading_rad(self) -> float:
+        return math.radians(self.axis_heading_deg)
+
+
+OBJECT_TYPES: dict[str, type[MissionObject]] = {cls.kind: cls for cls in (LyingObject, StandingObject)}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Step(Section):
+    """One ``[[steps]]`` table; ``index`` is its place in the list, not a key of the file."""
+
+    index: int = spec(lo=0)
+    label: str = spec("", max_chars=MAX_TEXT_CHARS)
 
     kind = ""
 
@@ -125,61 +187,105 @@ class Step:
         return f"steps[{self.index}]"
 
 
-@dataclass(frozen=True)
+def _check_timing(step: TakeoffStep | GotoStep) -> None:
+    present = [key for key in ("duration_s", "speed_m_s") if getattr(step, key) is not None]
+    if len(present) != 1:
+        raise ConfigError(f"{section_path(step).rstrip('.')}: give exactly one of duration_s or speed_m_s (got {', '.join(present) or 'neither'})")
+
+
+@dataclass(frozen=True, kw_only=True)
 class TakeoffStep(Step):
     """Climb straight up to ``height_m``; yaw turns to the mission heading, the arm to its start pose."""
 
-    height_m: float
-    duration_s: float | None
-    speed_m_s: float | None
+    height_m: float = spec(lo=0.1, hi=MAX_HEIGHT_M)
+    duration_s: float | None = spec(None, lo=0.1, hi=MAX_DURATION_S)
+    speed_m_s: float | None = spec(None, lo=0.01, hi=MAX_SPEED_M_S)
     kind = "takeoff"
 
+    def check(self) -> None:
+        _check_timing(self)
 
-@dataclass(frozen=True)
+
+@dataclass(frozen=True, kw_only=True)
 class GotoStep(Step):
-    """Fly to ``position_enu_m``: minimum-jerk over ``duration_s``, or at constant ``speed_m_s``.
+    """Fly to ``position_m``: minimum-jerk over ``duration_s``, or at constant ``speed_m_s``.
 
     ``through``: do not stop there; arrive at full speed and let the next step (a constant-speed
     go-to) turn the corner with a smooth blend.
     """
 
-    position_enu_m: tuple[float, float, float]
-    duration_s: float | None
-    speed_m_s: float | None
-    through: bool
+    position_m: tuple[float, ...] = spec(length=3, lo=-MAX_COORD_M, hi=MAX_COORD_M)
+    duration_s: float | None = spec(None, lo=0.1, hi=MAX_DURATION_S)
+    speed_m_s: float | None = spec(None, lo=0.01, hi=MAX_SPEED_M_S)
+    through: bool = spec(False)
     kind = "goto"
 
+    def check(self) -> None:
+        _check_timing(self)
+        path = section_path(self)
+        if not 0.0 < self.position_m[2] <= MAX_HEIGHT_M:
+            raise field_error(f"{path}position_m[2]", self.position_m[2], f"must be within (0, {MAX_HEIGHT_M:g}] (height above the floor)")
+        if self.through and self.speed_m_s is None:
+            raise field_error(f"{path}through", True, "a go-to flown through needs speed_m_s, not duration_s")
 
-@dataclass(frozen=True)
+    @property
+    def position_enu_m(self) -> tuple[float, ...]:
+        """The target in the world frame ENU."""
+        return self.position_m
+
+
+@dataclass(frozen=True, kw_only=True)
 class ArmStep(Step):
-    alpha_rad: tuple[float, float]
-    duration_s: float
+    alpha1_deg: float = spec(lo=-MAX_ANGLE_DEG, hi=MAX_ANGLE_DEG)
+    alpha2_deg: float = spec(lo=-MAX_ANGLE_DEG, hi=MAX_ANGLE_DEG)
+    duration_s: float = spec(lo=0.1, hi=MAX_DURATION_S)
     kind = "arm"
 
+    @property
+    def alpha_rad(self) -> tuple[float, float]:
+        return (math.radians(self.alpha1_deg), math.radians(self.alpha2_deg))
 
-@dataclass(frozen=True)
+
+@dataclass(frozen=True, kw_only=True)
 class WaitGraspStep(Step):
-    timeout_s: float
-    on_timeout: str
+    timeout_s: float = spec(lo=0.01, hi=MAX_DURATION_S)
+    on_timeout: str = spec(choices=ON_TIMEOUT)
     kind = "wait_grasp"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ReleaseStep(Step):
-    timeout_s: float
+    timeout_s: float = spec(lo=0.1, hi=MAX_DURATION_S)
     kind = "release"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class HoldStep(Step):
-    duration_s: float
+    duration_s: float = spec(lo=0.01, hi=MAX_DURATION_S)
     kind = "hold"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class LandStep(Step):
-    speed_m_s: float
+    speed_m_s: float = spec(lo=0.01, hi=MAX_SPEED_M_S)
     kind = "land"
+
+
+STEP_TYPES: dict[str, type[Step]] = {cls.kind: cls for cls in (TakeoffStep, GotoStep, ArmStep, WaitGraspStep,
+                                                                ReleaseStep, HoldStep, LandStep)}
+
+
+@dataclass(frozen=True, kw_only=True)
+class _MissionHead(Section):
+    """``[mission]``."""
+
+    name: str = spec(max_chars=MAX_TEXT_CHARS)
+    description: str = spec("", max_chars=MAX_TEXT_CHARS)
+    yaw_deg: float = spec(0.0, lo=-MAX_ANGLE_DEG, hi=MAX_ANGLE_DEG)
+
+    def check(self) -> None:
+        if not self.name or any(c.isspace() or c == ":" for c in self.name):
+            raise field_error(f"{section_path(self)}name", self.name, "must be a non-empty name without spaces or ':'")
 
 
 @dataclass(frozen=True)
@@ -204,287 +310,127 @@ class Mission:
         return len(self.steps) - 1
 
 
-# --- reading fields ------------------------------------------------------------------------------
-
-class _Table:
-    """One TOML table with its dotted path; every read is checked, unknown keys are refused."""
-
-    def __init__(self, data: object, path: str, params: Mapping[str, float]):
-        if data is None:
-            raise MissionError(f"{path}: missing table (required)")
-        if not isinstance(data, Mapping):
-            raise _fail(path, data, "must be a table")
-        self.data, self.path, self.params = dict(data), path, params
-
-    def field(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
-
-    def refuse_unknown(self, allowed: set[str]) -> None:
-        unknown = sorted(set(self.data) - allowed)
-        if unknown:
-            raise MissionError(f"{self.field(unknown[0])}: unknown key (allowed: {', '.join(sorted(allowed))})")
-
-    def has(self, key: str) -> bool:
-        return key in self.data
-
-    def _raw(self, key: str, required: bool) -> Any:
-        if key not in self.data:
-            if required:
-                raise MissionError(f"{self.field(key)}: missing (required)")
-            return None
-        return self.data[key]
-
-    def _resolve(self, name: str, value: Any) -> Any:
-        if isinstance(value, str) and value.startswith(PARAM_PREFIX):
-            param = value[len(PARAM_PREFIX):]
-            if param not in self.params:
-                declared = ", ".join(sorted(self.params)) or "none"
-                raise _fail(name, value, f"unknown parameter (declared in [variants]: {declared})")
-            return self.params[param]
-        return value
-
-    def number(self, key: str, lo: float, hi: float, *, required: bool = True, default: float | None = None) -> float | None:
-        value = self._raw(key, required)
-        if value is None:
-            return default
-        return finite_float(self.field(key), self._resolve(self.field(key), value), lo, hi)
-
-    def vector(self, key: str, length: int, lo: float, hi: float, *, required: bool = True) -> tuple[float, ...] | None:
-        value = self._raw(key, required)
-        if value is None:
-            return None
-        name = self.field(key)
-        if not isinstance(value, list):
-            raise _fail(name, value, f"must be a list of {length} numbers")
-        if len(value) != length:
-            raise _fail(name, value, f"must have exactly {length} elements")
-        return tuple(finite_float(f"{name}[{i}]", self._resolve(f"{name}[{i}]", v), lo, hi) for i, v in enumerate(value))
-
-    def string(self, key: str, *, required: bool = True, default: str = "", choices: tuple[str, ...] = ()) -> str:
-        value = self._raw(key, required)
-        if value is None:
-            return default
-        if not isinstance(value, str):
-            raise _fail(self.field(key), value, "must be a string")
-        if len(value) > MAX_TEXT_CHARS:
-            raise _fail(self.field(key), value, f"must be at most {MAX_TEXT_CHARS} characters (it has {len(value)})")
-        if choices and value not in choices:
-            raise _fail(self.field(key), value, "must be one of " + ", ".join(map(repr, choices)))
-        return value
-
-    def boolean(self, key: str, default: bool) -> bool:
-        value = self._raw(key, False)
-        if value is None:
-            return default
-        if not isinstance(value, bool):
-            raise _fail(self.field(key), value, "must be true or false")
-        return value
-
-    def one_of_timing(self, *keys: str) -> str:
-        present = [k for k in keys if k in self.data]
-        if len(present) != 1:
-            raise MissionError(f"{self.path}: give exactly one of {' or '.join(keys)} (got {', '.join(present) or 'neither'})")
-        return present[0]
-
-
 # --- parsing ---------------------------------------------------------------------------------------
 
 _TOP_KEYS = {"mission", "vehicle", "limits", "variants", "objects", "steps"}
-_COMMON_STEP_KEYS = {"kind", "label"}
-_STEP_KEYS = {
-    "takeoff": {"height_m", "duration_s", "speed_m_s"},
-    "goto": {"position_m", "duration_s", "speed_m_s", "through"},
-    "arm": {"alpha1_deg", "alpha2_deg", "duration_s"},
-    "wait_grasp": {"timeout_s", "on_timeout"},
-    "release": {"timeout_s"},
-    "hold": {"duration_s"},
-    "land": {"speed_m_s"},
-}
-STEP_KINDS = tuple(_STEP_KEYS)
+
+
+def _of_kind(types: Mapping[str, type], data: object, path: str, **given: Any) -> Any:
+    """The table at ``path`` built as the type its ``kind`` key names."""
+    if not isinstance(data, Mapping):
+        raise field_error(path, data, "must be a table")
+    if "kind" not in data:
+        raise ConfigError(f"{path}.kind: missing (required)")
+    kind = one_of(f"{path}.kind", data["kind"], types)
+    return build_section(types[kind], {k: v for k, v in data.items() if k != "kind"}, f"{path}.", **given)
+
+
+def _substituted(value: Any, path: str, params: Mapping[str, float], used: set[str]) -> Any:
+    """``value`` with every "$name" replaced by the chosen variant's number; ``used`` collects the names."""
+    if isinstance(value, str) and value.startswith(PARAM_PREFIX):
+        param = value[len(PARAM_PREFIX):]
+        if param not in params:
+            declared = ", ".join(sorted(params)) or "none"
+            raise field_error(path, value, f"unknown parameter (declared in [variants]: {declared})")
+        used.add(param)
+        return params[param]
+    if isinstance(value, Mapping):
+        return {k: _substituted(v, f"{path}.{k}" if path else k, params, used) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_substituted(v, f"{path}[{i}]", params, used) for i, v in enumerate(value)]
+    return value
 
 
 def _select_variant(data: Mapping[str, Any], variant: str | None) -> tuple[str | None, tuple[str, ...], dict[str, float]]:
     raw = data.get("variants")
     if raw is None:
         if variant is not None:
-            raise _fail("variants", variant, "this mission has no variants")
+            raise field_error("variants", variant, "this mission has no variants")
         return None, (), {}
     if not isinstance(raw, Mapping) or not raw:
-        raise _fail("variants", raw, "must be a table of named parameter tables")
+        raise field_error("variants", raw, "must be a table of named parameter tables")
     names = tuple(raw)
     first_params: set[str] | None = None
     for name, params in raw.items():
         if not isinstance(params, Mapping):
-            raise _fail(f"variants.{name}", params, "must be a table of parameters")
+            raise field_error(f"variants.{name}", params, "must be a table of parameters")
         if first_params is None:
             first_params = set(params)
         elif set(params) != first_params:
-            raise _fail(f"variants.{name}", sorted(params), f"must define the same parameters as variants.{names[0]}: {sorted(first_params)}")
+            raise field_error(f"variants.{name}", sorted(params), f"must define the same parameters as variants.{names[0]}: {sorted(first_params)}")
         for key, value in params.items():
             finite_float(f"variants.{name}.{key}", value)
     chosen = names[0] if variant is None else variant
     if chosen not in raw:
-        raise _fail("variant", chosen, "must be one of " + ", ".join(map(repr, names)))
+        raise field_error("variant", chosen, "must be one of " + ", ".join(map(repr, names)))
     return chosen, names, {k: float(v) for k, v in raw[chosen].items()}
 
 
-def _parse_limits(data: object) -> MissionLimits:
-    if data is None:
-        return MissionLimits()
-    table = _Table(data, "limits", {})
-    table.refuse_unknown(set(_LIMIT_KEYS))
-    values = {}
-    for key, (fld, factor, lo, hi) in _LIMIT_KEYS.items():
-        if table.has(key):
-            values[fld] = table.number(key, lo, hi) * factor
-    return MissionLimits(**values)
-
-
-def _parse_object(i: int, data: object, params: Mapping[str, float]) -> MissionObject:
-    t = _Table(data, f"objects[{i}]", params)
-    kind = t.string("kind", choices=OBJECT_KINDS)
-    allowed = {"name", "kind", "position_m", "radius_m", "length_m", "mass_kg"}
-    allowed |= {"stand_height_m", "axis_heading_deg"} if kind == "lying" else set()
-    t.refuse_unknown(allowed)
-    x, y = t.vector("position_m", 2, -MAX_COORD_M, MAX_COORD_M)
-    radius = t.number("radius_m", 0.005, 0.5)
-    length = t.number("length_m", 0.01, 2.0)
-    mass = t.number("mass_kg", 0.0, 20.0)
-    if kind == "lying":
-        support = t.number("stand_height_m", 0.0, MAX_HEIGHT_M)
-        centre_z = support + radius
-        heading = math.radians(t.number("axis_heading_deg", -360.0, 360.0, required=False, default=0.0))
-    else:
-        support, centre_z, heading = 0.0, 0.5 * length, 0.0
-    return MissionObject(name=t.string("name", required=False, default=f"object{i}"), kind=kind,
-                         centre_enu_m=(x, y, centre_z), radius_m=radius, length_m=length, mass_kg=mass,
-                         support_height_m=support, axis_heading_rad=heading)
-
-
-def _parse_step(i: int, data: object, params: Mapping[str, float]) -> Step:
-    t = _Table(data, f"steps[{i}]", params)
-    kind = t.string("kind", choices=STEP_KINDS)
-    t.refuse_unknown(_COMMON_STEP_KEYS | _STEP_KEYS[kind])
-    common = {"index": i, "label": t.string("label", required=False)}
-    if kind == "takeoff":
-        timing = t.one_of_timing("duration_s", "speed_m_s")
-        return TakeoffStep(**common, height_m=t.number("height_m", 0.1, MAX_HEIGHT_M),
-                           duration_s=t.number("duration_s", 0.1, MAX_DURATION_S) if timing == "duration_s" else None,
-                           speed_m_s=t.number("speed_m_s", 0.01, 5.0) if timing == "speed_m_s" else None)
-    if kind == "goto":
-        timing = t.one_of_timing("duration_s", "speed_m_s")
-        position = t.vector("position_m", 3, -MAX_COORD_M, MAX_COORD_M)
-        if not 0.0 < position[2] <= MAX_HEIGHT_M:
-            raise _fail(f"{t.path}.position_m[2]", position[2], f"must be within (0, {MAX_HEIGHT_M:g}] (height above the floor)")
-        through = t.boolean("through", False)
-        if through and timing != "speed_m_s":
-            raise _fail(f"{t.path}.through", True, "a go-to flown through needs speed_m_s, not duration_s")
-        return GotoStep(**common, position_enu_m=position, through=through,
-                        duration_s=t.number("duration_s", 0.1, MAX_DURATION_S) if timing == "duration_s" else None,
-                        speed_m_s=t.number("speed_m_s", 0.01, 5.0) if timing == "speed_m_s" else None)
-    if kind == "arm":
-        alpha = (math.radians(t.number("alpha1_deg", -MAX_ANGLE_DEG, MAX_ANGLE_DEG)),
-                 math.radians(t.number("alpha2_deg", -MAX_ANGLE_DEG, MAX_ANGLE_DEG)))
-        return ArmStep(**common, alpha_rad=alpha, duration_s=t.number("duration_s", 0.1, MAX_DURATION_S))
-    if kind == "wait_grasp":
-        return WaitGraspStep(**common, timeout_s=t.number("timeout_s", 0.01, MAX_DURATION_S),
-                             on_timeout=t.string("on_timeout", choices=ON_TIMEOUT))
-    if kind == "release":
-        return ReleaseStep(**common, timeout_s=t.number("timeout_s", 0.1, MAX_DURATION_S))
-    if kind == "hold":
-        return HoldStep(**common, duration_s=t.number("duration_s", 0.01, MAX_DURATION_S))
-    return LandStep(**common, speed_m_s=t.number("speed_m_s", 0.01, 5.0))
+def _parse_object(i: int, data: object) -> MissionObject:
+    named = {"name": f"object{i}", **data} if isinstance(data, Mapping) else data  # an unnamed one is objectN
+    return _of_kind(OBJECT_TYPES, named, f"objects[{i}]")
 
 
 def _check_order(steps: tuple[Step, ...], objects: tuple[MissionObject, ...]) -> None:
     """Steps out of order: the rules a sequence must keep to be flyable."""
     if len(steps) < 2:
-        raise _fail("steps", len(steps), "a mission needs at least a takeoff and a land step")
+        raise field_error("steps", len(steps), "a mission needs at least a takeoff and a land step")
     if len(steps) > MAX_STEPS:
-        raise _fail("steps", len(steps), f"at most {MAX_STEPS} steps")
+        raise field_error("steps", len(steps), f"at most {MAX_STEPS} steps")
     if not isinstance(steps[0], TakeoffStep):
-        raise _fail("steps[0].kind", steps[0].kind, "the first step must be 'takeoff'")
+        raise field_error("steps[0].kind", steps[0].kind, "the first step must be 'takeoff'")
     if not isinstance(steps[-1], LandStep):
-        raise _fail(f"steps[{len(steps) - 1}].kind", steps[-1].kind, "the last step must be 'land'")
+        raise field_error(f"steps[{len(steps) - 1}].kind", steps[-1].kind, "the last step must be 'land'")
     holding = False
     for step in steps[1:-1]:
         if isinstance(step, (TakeoffStep, LandStep)):
-            raise _fail(f"{step.path}.kind", step.kind, "takeoff only first and land only last")
+            raise field_error(f"{step.path}.kind", step.kind, "takeoff only first and land only last")
         if isinstance(step, WaitGraspStep):
             if not objects:
-                raise _fail(f"{step.path}.kind", step.kind, "nothing to grasp: the mission has no [[objects]]")
+                raise field_error(f"{step.path}.kind", step.kind, "nothing to grasp: the mission has no [[objects]]")
             if holding:
-                raise _fail(f"{step.path}.kind", step.kind, "a grasp is already expected and not yet released")
+                raise field_error(f"{step.path}.kind", step.kind, "a grasp is already expected and not yet released")
             holding = True
         if isinstance(step, ReleaseStep):
             if not holding:
-                raise _fail(f"{step.path}.kind", step.kind, "a release without a grasp: no wait_grasp before it")
+                raise field_error(f"{step.path}.kind", step.kind, "a release without a grasp: no wait_grasp before it")
             holding = False
     for step, following in zip(steps, steps[1:]):
         if isinstance(step, GotoStep) and step.through and not (isinstance(following, GotoStep) and following.speed_m_s is not None):
-            raise _fail(f"{step.path}.through", True, f"must be followed by a go-to with speed_m_s (steps[{following.index}] is '{following.kind}')")
-
-
-def _unused_parameters(data: Any, params: Mapping[str, float]) -> set[str]:
-    used: set[str] = set()
-
-    def walk(v: Any) -> None:
-        if isinstance(v, str) and v.startswith(PARAM_PREFIX):
-            used.add(v[len(PARAM_PREFIX):])
-        elif isinstance(v, Mapping):
-            for x in v.values():
-                walk(x)
-        elif isinstance(v, list):
-            for x in v:
-                walk(x)
-
-    walk({k: v for k, v in data.items() if k != "variants"})
-    return set(params) - used
+            raise field_error(f"{step.path}.through", True, f"must be followed by a go-to with speed_m_s (steps[{following.index}] is '{following.kind}')")
 
 
 def parse_mission(data: Mapping[str, Any], source: str = "<mapping>", variant: str | None = None) -> Mission:
     """Build and check a mission from a parsed TOML document; MissionError names the bad field."""
     try:
         return _parse(data, source, variant)
-    except MissionError as exc:
-        raise MissionError(f"{source}: {exc}") from None
-    except ConfigError as exc:  # from companion.validation: same message shape
+    except ConfigError as exc:  # the tables' and this module's checks: one message shape
         raise MissionError(f"{source}: {exc}") from None
 
 
 def _parse(data: Mapping[str, Any], source: str, variant: str | None) -> Mission:
-    top = _Table(data, "", {})
-    top.refuse_unknown(_TOP_KEYS)
+    refuse_unknown_keys("", data, _TOP_KEYS)
     chosen, variant_names, params = _select_variant(data, variant)
-    unused = _unused_parameters(data, params)
+    used: set[str] = set()
+    doc = _substituted({k: v for k, v in data.items() if k != "variants"}, "", params, used)
+    unused = sorted(set(params) - used)
     if unused:
-        raise _fail(f"variants.{chosen}.{sorted(unused)[0]}", params[sorted(unused)[0]], "declared but never referenced as \"$name\"")
+        raise field_error(f"variants.{chosen}.{unused[0]}", params[unused[0]], "declared but never referenced as \"$name\"")
 
-    head = _Table(data.get("mission"), "mission", params)
-    head.refuse_unknown({"name", "description", "yaw_deg"})
-    name = head.string("name")
-    if not name or any(c.isspace() or c == ":" for c in name):
-        raise _fail("mission.name", name, "must be a non-empty name without spaces or ':'")
-
-    veh = _Table(data.get("vehicle"), "vehicle", params)
-    veh.refuse_unknown({"start_position_m", "start_alpha_deg"})
-    start_xy = veh.vector("start_position_m", 2, -MAX_COORD_M, MAX_COORD_M)
-    start_alpha = tuple(math.radians(a) for a in veh.vector("start_alpha_deg", 2, -MAX_ANGLE_DEG, MAX_ANGLE_DEG))
-
-    objects_raw = data.get("objects", [])
+    head = build_section(_MissionHead, doc.get("mission"), "mission.")
+    start = build_section(VehicleStart, doc.get("vehicle"), "vehicle.")
+    objects_raw = doc.get("objects", [])
     if not isinstance(objects_raw, list):
-        raise _fail("objects", objects_raw, "must be an array of tables ([[objects]])")
-    steps_raw = data.get("steps")
+        raise field_error("objects", objects_raw, "must be an array of tables ([[objects]])")
+    steps_raw = doc.get("steps")
     if not isinstance(steps_raw, list):
-        raise _fail("steps", steps_raw, "must be an array of tables ([[steps]])")
-    objects = tuple(_parse_object(i, o, params) for i, o in enumerate(objects_raw))
-    steps = tuple(_parse_step(i, s, params) for i, s in enumerate(steps_raw))
+        raise field_error("steps", steps_raw, "must be an array of tables ([[steps]])")
+    objects = tuple(_parse_object(i, o) for i, o in enumerate(objects_raw))
+    steps = tuple(_of_kind(STEP_TYPES, s, f"steps[{i}]", index=i) for i, s in enumerate(steps_raw))
     _check_order(steps, objects)
 
-    return Mission(name=name, description=head.string("description", required=False),
-                   yaw_rad=math.radians(head.number("yaw_deg", -MAX_ANGLE_DEG, MAX_ANGLE_DEG, required=False, default=0.0)),
-                   vehicle=VehicleStart(position_xy_m=start_xy, alpha_rad=start_alpha),
-                   limits=_parse_limits(data.get("limits")), objects=objects, steps=steps,
+    return Mission(name=head.name, description=head.description, yaw_rad=math.radians(head.yaw_deg), vehicle=start,
+                   limits=build_section(MissionLimits, doc.get("limits"), "limits."), objects=objects, steps=steps,
                    variant=chosen, variants=variant_names, source=source)
 
 

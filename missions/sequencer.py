@@ -37,11 +37,10 @@ import numpy as np
 from companion.config import VehicleConfig
 from companion.errors import InputRejected, MissionError
 from companion.frames import wrap_angle
-from companion.types import N_DOF, Reference
+from companion.types import N_DOF, Chi, Reference
 
 from . import trajectory as tj
 from .schema import (
-    LIMIT_FILE_KEY,
     ArmStep,
     GotoStep,
     HoldStep,
@@ -170,20 +169,20 @@ def _check_plan(step: Step, plan: _Plan, mission: Mission, floor_z_m: float, veh
     if _over(accel, lim.max_accel_m_s2):
         raise MissionError(f"{where}: implies a peak acceleration of {accel:.3g} m/s² (limit limits.max_accel_m_s2 = {lim.max_accel_m_s2:g})")
     _, _, yaw_rate, yaw_acc = plan.yaw.sample(_SAMPLES_PER_PIECE)
-    for peak, limit, what, key in ((np.max(np.abs(yaw_rate)), lim.max_yaw_rate_rad_s, "yaw rate", "max_yaw_rate_rad_s"),
-                                   (np.max(np.abs(yaw_acc)), lim.max_yaw_accel_rad_s2, "yaw acceleration", "max_yaw_accel_rad_s2")):
+    for peak, limit, what, key in ((np.max(np.abs(yaw_rate)), lim.max_yaw_rate_rad_s, "yaw rate", "max_yaw_rate_deg_s"),
+                                   (np.max(np.abs(yaw_acc)), lim.max_yaw_accel_rad_s2, "yaw acceleration", "max_yaw_accel_deg_s2")):
         if _over(float(peak), limit):
             raise MissionError(f"{where}: implies a peak {what} of {math.degrees(peak):.3g} deg/s{'²' if 'accel' in key else ''} "
-                               f"(limit limits.{LIMIT_FILE_KEY[key]} = {math.degrees(limit):g})")
+                               f"(limit limits.{key} = {math.degrees(limit):g})")
     _, arm, arm_rate, arm_acc = plan.arm.sample(_SAMPLES_PER_PIECE)
     joint_speed_limit = lim.max_joint_speed_rad_s
     if vehicle is not None:
         joint_speed_limit = min(joint_speed_limit, vehicle.joints.max_speed_rad_s)
-    for peak, limit, what, key in ((np.max(np.abs(arm_rate)), joint_speed_limit, "joint speed", "max_joint_speed_rad_s"),
-                                   (np.max(np.abs(arm_acc)), lim.max_joint_accel_rad_s2, "joint acceleration", "max_joint_accel_rad_s2")):
+    for peak, limit, what, key in ((np.max(np.abs(arm_rate)), joint_speed_limit, "joint speed", "max_joint_speed_deg_s"),
+                                   (np.max(np.abs(arm_acc)), lim.max_joint_accel_rad_s2, "joint acceleration", "max_joint_accel_deg_s2")):
         if _over(float(peak), limit):
             raise MissionError(f"{where}: implies a peak {what} of {math.degrees(peak):.3g} deg/s{'²' if 'accel' in key else ''} "
-                               f"(limit limits.{LIMIT_FILE_KEY[key]} = {math.degrees(limit):g})")
+                               f"(limit limits.{key} = {math.degrees(limit):g})")
     lowest = float(np.min(pos[:, 2]))
     if lowest < floor_z_m - 1e-9:
         raise MissionError(f"{step.path}: goes down to z = {lowest:.3f} m, below the floor (the start height {floor_z_m:.3f} m)")
@@ -218,7 +217,8 @@ def nominal_start_chi(mission: Mission, floor_z_m: float = 0.0) -> np.ndarray:
 
 
 def _initial_state(start_chi: np.ndarray) -> _State:
-    return _State(pos=start_chi[0:3].copy(), vel=np.zeros(3), yaw=float(start_chi[5]), arm=start_chi[6:8].copy())
+    return _State(pos=start_chi[Chi.POS].copy(), vel=np.zeros(3), yaw=float(start_chi[Chi.YAW]),
+                  arm=start_chi[Chi.ALPHA].copy())
 
 
 def validate_timeline(mission: Mission, start_chi=None, vehicle: VehicleConfig | None = None) -> tuple[TimelineEntry, ...]:
@@ -226,7 +226,7 @@ def validate_timeline(mission: Mission, start_chi=None, vehicle: VehicleConfig |
     limits; also the landing a wait_grasp with ``on_timeout = "abort"`` would start. Returns the
     nominal timeline."""
     start = nominal_start_chi(mission) if start_chi is None else _checked_start(start_chi)
-    floor_z = float(start[2])
+    floor_z = float(start[Chi.Z])
     state, t_s, entries = _initial_state(start), 0.0, []
     land = mission.steps[mission.land_index]
     for step in mission.steps:
@@ -253,12 +253,12 @@ def check_start(mission: Mission, start_chi) -> np.ndarray:
     start = _checked_start(start_chi)
     lim = mission.limits
     expected = np.array(mission.vehicle.position_xy_m)
-    distance = float(np.linalg.norm(start[0:2] - expected))
+    distance = float(np.linalg.norm(start[Chi.XY] - expected))
     if distance > lim.start_position_tolerance_m:
         raise MissionError(f"vehicle.start_position_m = {list(mission.vehicle.position_xy_m)}: the vehicle stands at "
-                           f"{np.round(start[0:2], 3).tolist()}, {distance:.3f} m away "
+                           f"{np.round(start[Chi.XY], 3).tolist()}, {distance:.3f} m away "
                            f"(limit limits.start_position_tolerance_m = {lim.start_position_tolerance_m:g})")
-    for i, (measured, wanted) in enumerate(zip(start[6:8], mission.vehicle.alpha_rad)):
+    for i, (measured, wanted) in enumerate(zip(start[Chi.ALPHA], mission.vehicle.alpha_rad)):
         if abs(measured - wanted) > lim.start_alpha_tolerance_rad:
             raise MissionError(f"vehicle.start_alpha_deg[{i}] = {math.degrees(wanted):g}: the arm stands at {math.degrees(measured):.2f} deg "
                                f"(limit limits.start_alpha_tolerance_deg = {math.degrees(lim.start_alpha_tolerance_rad):g})")
@@ -272,7 +272,7 @@ class MissionSequencer:
         self.mission = mission
         start = check_start(mission, start_chi)
         self.timeline = validate_timeline(mission, start, vehicle)
-        self._floor_z = float(start[2])
+        self._floor_z = float(start[Chi.Z])
         self._initial = _initial_state(start)
         self._index = 0
         self._plan: _Plan | None = None
@@ -349,7 +349,7 @@ class MissionSequencer:
             self._holding, self._grasp_s = True, t_s
             actions.append("grasped")
         self._last_band = band_closed
-        self._advance(t_s, float(chi[2]), band_closed, actions)
+        self._advance(t_s, float(chi[Chi.Z]), band_closed, actions)
         self._last_reference = self._reference(t_s)
         return self._last_reference, actions
 

@@ -33,7 +33,7 @@ from companion.types import (
     SpoolState,
     VehicleTelemetry,
 )
-from companion.validation import joint_goal
+from companion.validation import submitted_joint_goal
 
 from .world import CommandResult, SimWorld
 
@@ -192,14 +192,9 @@ class SimArm:
         self._running = False
 
     def submit(self, command: JointCommand) -> None:
-        if not self._running:
-            self._stats.rejected += 1
+        goal = submitted_joint_goal(command, self.mode, running=self._running, stats=self._stats)
+        if goal is None:
             return
-        try:
-            goal = joint_goal(command, self.mode)
-        except InputRejected:
-            self._stats.rejected += 1
-            raise
         current = self.mode is JointMode.CURRENT
         if current:
             goal = np.clip(goal, -self._current_limit_a, self._current_limit_a)

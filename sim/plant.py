@@ -93,7 +93,7 @@ from companion.config import VehicleConfig, with_changes
 from companion.errors import InputRejected, field_error
 from companion.frames import euler_zyx_to_quat, euler_zyx_to_rotmat
 from companion.model import ModelParams, UamModel
-from companion.types import JointMode
+from companion.types import Chi, JointMode
 from companion.validation import finite_float, finite_vector, require_finite_array
 
 from ._ops import ArrayOps, FloatOps
@@ -416,8 +416,9 @@ class Plant:
     def _pose_terms(self):
         """Sines and cosines (the generated code's ``tr``), R = Rz(ψ)Ry(θ)Rx(φ) row-major, ω_body = W η̇."""
         sin, cos = self._ops.sin, self._ops.cos
-        phi, th, psi, a1, a2 = self._q[3:8]
-        dphi, dth, dpsi = self._dq[3:6]
+        phi, th, psi = self._q[Chi.RPY]
+        a1, a2 = self._q[Chi.ALPHA]
+        dphi, dth, dpsi = self._dq[Chi.RPY]
         sphi, cphi, sth, cth, spsi, cpsi = sin(phi), cos(phi), sin(th), cos(th), sin(psi), cos(psi)
         trig = (sphi, cphi, sth, cth, spsi, cpsi, sin(a1), cos(a1), sin(a1 + a2), cos(a1 + a2))
         rot = (cpsi * cth, cpsi * sth * sphi - spsi * cphi, cpsi * sth * cphi + spsi * sphi,
@@ -439,7 +440,7 @@ class Plant:
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
         hz = self._rotor_plane_z_m
         gains = []
-        x, y = self._q[0], self._q[1]
+        x, y = self._q[Chi.X], self._q[Chi.Y]
         reach = self._rotor_reach_m + radius + aero.stand_top_radius_m
         stands = [stand for stand in self._stand_tops
                   if ops.any((x - stand[1]) ** 2 + (y - stand[2]) ** 2 < reach * reach)]
@@ -472,7 +473,7 @@ class Plant:
         """
         aero = self.cfg.sim.aero
         dq = self._dq
-        vx, vy, vz = dq[0], dq[1], dq[2]
+        vx, vy, vz = dq[Chi.X], dq[Chi.Y], dq[Chi.Z]
         speed = ops.sqrt(vx * vx + vy * vy + vz * vz)
         k_bluff = 0.5 * aero.air_density_kg_m3 * aero.body_drag_area_m2 * speed
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
@@ -666,12 +667,13 @@ class Plant:
             r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
             (bx, bz), from_shoulder, from_elbow = self._tip_body(trig)
             q = self._q
-            tip = (q[0] + r00 * bx + r02 * bz, q[1] + r10 * bx + r12 * bz, q[2] + r20 * bx + r22 * bz)
+            tip = (q[Chi.X] + r00 * bx + r02 * bz, q[Chi.Y] + r10 * bx + r12 * bz, q[Chi.Z] + r20 * bx + r22 * bz)
             near = self._near_objects(tip)
         busy = self._gripper_busy
         load = None
         if self._any_held:
-            acc = self._ops.sqrt(self._dd[0] ** 2 + self._dd[1] ** 2 + (self._dd[2] + self._params.g_m_s2) ** 2)
+            dd = self._dd
+            acc = self._ops.sqrt(dd[Chi.X] ** 2 + dd[Chi.Y] ** 2 + (dd[Chi.Z] + self._params.g_m_s2) ** 2)
             load = self._held_mass_kg * acc  # ASM: the tip accelerates with the base
             busy = busy or bool(np.any(load > self.cfg.gripper.hold_force_n))
         if not (near or busy or driven):
@@ -715,11 +717,11 @@ class Plant:
         dq = self._dq
         bx, bz = tip_body
         # body frame: ω × r + α̇1 e_y × (r − shoulder) + α̇2 e_y × (r − elbow), with e_y × d = (d_z, 0, −d_x)
-        ux = wy * bz + dq[6] * from_shoulder[1] + dq[7] * from_elbow[1]
+        ux = wy * bz + dq[Chi.ALPHA1] * from_shoulder[1] + dq[Chi.ALPHA2] * from_elbow[1]
         uy = wz * bx - wx * bz
-        uz = -wy * bx - dq[6] * from_shoulder[0] - dq[7] * from_elbow[0]
-        vel = (dq[0] + r00 * ux + r01 * uy + r02 * uz, dq[1] + r10 * ux + r11 * uy + r12 * uz,
-               dq[2] + r20 * ux + r21 * uy + r22 * uz)
+        uz = -wy * bx - dq[Chi.ALPHA1] * from_shoulder[0] - dq[Chi.ALPHA2] * from_elbow[0]
+        vel = (dq[Chi.X] + r00 * ux + r01 * uy + r02 * uz, dq[Chi.Y] + r10 * ux + r11 * uy + r12 * uz,
+               dq[Chi.Z] + r20 * ux + r21 * uy + r22 * uz)
         s12, c12 = trig[8], trig[9]
         axes = ((r01, r11, r21),  # band x = body y
                 (r00 * s12 + r02 * c12, r10 * s12 + r12 * c12, r20 * s12 + r22 * c12),  # link-2 z
@@ -894,15 +896,15 @@ class Plant:
 
     @property
     def pos_enu_m(self) -> np.ndarray:
-        return self._cached("pos", lambda: self._columns(self._q[0:3]))
+        return self._cached("pos", lambda: self._columns(self._q[Chi.POS]))
 
     @property
     def vel_enu_m_s(self) -> np.ndarray:
-        return self._cached("vel", lambda: self._columns(self._dq[0:3]))
+        return self._cached("vel", lambda: self._columns(self._dq[Chi.POS]))
 
     @property
     def q_wxyz(self) -> np.ndarray:
-        return self._cached("q", lambda: euler_zyx_to_quat(self._columns(self._q[3:6])))
+        return self._cached("q", lambda: euler_zyx_to_quat(self._columns(self._q[Chi.RPY])))
 
     @property
     def omega_flu_rad_s(self) -> np.ndarray:
@@ -912,8 +914,8 @@ class Plant:
     def specific_force_flu_m_s2(self) -> np.ndarray:
         """What an accelerometer at the base COM reads: Rᵀ (p̈ + g e3), p̈ from the last step."""
         def build():
-            rot = euler_zyx_to_rotmat(self._columns(self._q[3:6]))
-            acc = self._columns(self._dd[0:3]) + np.array([0.0, 0.0, self._params.g_m_s2])
+            rot = euler_zyx_to_rotmat(self._columns(self._q[Chi.RPY]))
+            acc = self._columns(self._dd[Chi.POS]) + np.array([0.0, 0.0, self._params.g_m_s2])
             return np.einsum("...ji,...j->...i", rot, acc)
         return self._cached("specific_force", build)
 
@@ -928,13 +930,13 @@ class Plant:
         offset = self.truth.com_offset_m
         if not any(offset):
             return self.pos_enu_m
-        rot = euler_zyx_to_rotmat(self._columns(self._q[3:6]))
+        rot = euler_zyx_to_rotmat(self._columns(self._q[Chi.RPY]))
         return self.pos_enu_m - np.einsum("...ij,j->...i", rot, np.asarray(offset))
 
     @property
     def servo_angle_rad(self) -> np.ndarray:
-        """(..., 2) where the servos' output shafts are (what their encoders read); the links are ``chi[..., 6:8]``."""
-        return self._columns(self._servo_angles(self._ops, self._q[6:8]))
+        """(..., 2) where the servos' output shafts are (what their encoders read); the links are ``chi[..., Chi.ALPHA]``."""
+        return self._columns(self._servo_angles(self._ops, self._q[Chi.ALPHA]))
 
     @property
     def joint_current_a(self) -> np.ndarray:

@@ -41,6 +41,7 @@ from companion.config import VehicleConfig
 from companion.types import (
     ActuatorSetpoint,
     AttitudeSetpoint,
+    Chi,
     FlightMode,
     ImuSample,
     JointMode,
@@ -366,7 +367,7 @@ class SimWorld:
 
     def joint_state(self) -> JointState:
         p = self.plant
-        return JointState(t_s=p.t_s, alpha_rad=self.encoder.measure(p.servo_angle_rad), dalpha_rad_s=p.dchi[6:8].copy(),
+        return JointState(t_s=p.t_s, alpha_rad=self.encoder.measure(p.servo_angle_rad), dalpha_rad_s=p.dchi[Chi.ALPHA].copy(),
                           current_a=np.asarray(p.joint_current_a, dtype=float).copy())
 
     def set_spool_duty(self, duty: float) -> None:

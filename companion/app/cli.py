@@ -197,7 +197,7 @@ def _check_args(args: argparse.Namespace) -> None:
 
 def _dispatch(args: argparse.Namespace) -> tuple[int, object]:
     """(exit code, the result that ``--json`` writes, or None)."""
-    from companion.runtime.session import runner
+    from companion.app import runner
 
     if args.command == "run":
         summary = runner.run_command(args)

@@ -27,20 +27,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from companion.runtime.session import MOCAP_FORWARD_HZ, Companion, MocapForwarder, Ports, land_unless_landing
+from companion.core.flight_core import MOCAP_FORWARD_HZ, FlightCore
+from companion.runtime.session import (AUTOPILOT_TIMEOUT_S, FlightSession, Ports, land_unless_landing, read_inputs,
+                                       start_devices)
 from companion.config import SiteConfig, VehicleConfig
 from companion.app.control_socket import serve as serve_socket
 from companion.errors import AerograspError, ConfigError, DeviceError, PreflightError
-from companion.core.estimation import StateEstimator
-from companion.runtime.flightlog import FlightLog, dumps_json_safe
+from companion.runtime.flightlog import dumps_json_safe
 from companion.runtime.loop import FixedRateLoop
 from companion.preflight import link_age_s
 from companion.app.sdnotify import Notifier
-from companion.types import StateEstimate, VehicleTelemetry
-from companion.app.wiring import open_backend
+from companion.types import Chi, VehicleTelemetry
+from companion.app.wiring import Backend, open_backend
 
 PREFLIGHT_PERIOD_S = 1.0
-AUTOPILOT_TIMEOUT_S = 10.0
 TRANSITION_GRACE_S = 20.0  # longest device hand-over (autopilot connect 10 s + first samples 5 s) kept alive
 KICK_DIVISOR = 4  # WATCHDOG=1 every WatchdogSec / 4 (systemd wants at least every half period)
 LOG_LINES = 500
@@ -49,11 +49,25 @@ LOG_LINES = 500
 @dataclass
 class _Flight:
     mission_id: str
-    companion: Companion
+    mission: Any  # None: a takeover
+    backend: Backend
+    stack: contextlib.ExitStack
     run_dir: Path
+    session: FlightSession | None = None  # once it flies
     task: asyncio.Task | None = None
-    takeover: bool = False
-    truth: dict | None = None  # the simulated vehicle's, for the summary
+    land_request: str | None = None  # asked before the session existed
+
+    @property
+    def takeover(self) -> bool:
+        return self.mission is None
+
+    @property
+    def step(self) -> str:
+        return self.session.step if self.session is not None else "starting"
+
+    @property
+    def events(self) -> list[tuple[float, str, dict]]:
+        return self.session.events if self.session is not None else []
 
 
 @dataclass
@@ -61,11 +75,25 @@ class _Idle:
     stack: contextlib.AsyncExitStack
     ports: Ports
     loop: FixedRateLoop
-    mocap: MocapForwarder  # the same gate as in flight: PX4 gets only what it accepted
-    estimate: StateEstimate | None = None
+    core: FlightCore  # observing only: the same gate as in flight, so PX4 gets only what it accepted
     task: asyncio.Task | None = None
     problems: list[str] = field(default_factory=lambda: ["not checked yet"])
     checked_t_s: float = float("nan")
+
+
+class WatchdogGate:
+    """Whether a heartbeat kicks systemd's watchdog: only when the loops ticked since the last
+    check, or while a device hand-over (no loop ticking) is younger than ``grace_s``. A loop
+    stalled for longer than WatchdogSec then gets the service restarted."""
+
+    def __init__(self, grace_s: float = TRANSITION_GRACE_S):
+        self.grace_s = grace_s
+        self._last_ticks = -1
+
+    def kick(self, now_s: float, ticks: int, busy_since_s: float | None) -> bool:
+        progressed, self._last_ticks = ticks > self._last_ticks, ticks
+        handing_over = busy_since_s is not None and now_s - busy_since_s < self.grace_s
+        return progressed or handing_over
 
 
 class Daemon:
@@ -127,8 +155,15 @@ class Daemon:
         self._say(f"{name}: {'landing, then stopping' if self.flight else 'stopping'}")
         self.notifier.stopping("landing, then stopping" if self.flight else "stopping")
         if self.flight is not None:
-            self.flight.companion.request_land(f"signal {name}")
+            self._land_flight(f"signal {name}")
         self._stopping.set()
+
+    def _land_flight(self, why: str) -> None:
+        flight = self.flight
+        if flight.session is not None:
+            flight.session.request_land(why)
+        else:
+            flight.land_request = why
 
     # --- the idle monitor -------------------------------------------------------------------
 
@@ -136,20 +171,15 @@ class Daemon:
         self._busy_since = time.monotonic()
         stack = contextlib.AsyncExitStack()
         try:
-            backend = stack.enter_context(open_backend(self.backend, self.cfg, self.scene_mission, seed=self.seed,
-                                                       realtime=True, site=self.site))
+            backend = await self._open_backend(self.scene_mission, stack)
             p = backend.ports
-            for device in (p.pose, p.arm, p.spool):
-                await device.start()
-                stack.push_async_callback(device.close)
-            await p.flight.start(timeout_s=AUTOPILOT_TIMEOUT_S)
-            stack.push_async_callback(p.flight.close)
+            await start_devices(p, stack)
         except BaseException:
             await stack.aclose()
             self._busy_since = None
             raise
         idle = _Idle(stack=stack, ports=p, loop=FixedRateLoop(p.clock, MOCAP_FORWARD_HZ, self._idle_tick),
-                     mocap=MocapForwarder(StateEstimator(safety=self.cfg.safety), p.flight))
+                     core=FlightCore(self.cfg, None, self.controller))
         self.idle = idle
         self._busy_since = None
         idle.task = asyncio.create_task(idle.loop.run())
@@ -162,11 +192,12 @@ class Daemon:
             await self._take_over(p, tel)  # unless the idle loop's own check got there first
 
     async def _idle_tick(self, t_s: float, k: int) -> bool:
-        p, mocap = self.idle.ports, self.idle.mocap
-        tel = p.flight.telemetry()
-        self.idle.estimate = mocap.estimator.update(t_s, p.pose.latest(), tel.imu if tel is not None else None,
-                                                    p.arm.latest())
-        await mocap.forward(t_s)
+        p = self.idle.ports
+        inputs = read_inputs(p)
+        tel = inputs.telemetry
+        forward = self.idle.core.observe(t_s, inputs)
+        if forward is not None:
+            await p.flight.send_mocap(forward)
         if (k + 1) % max(1, round(PREFLIGHT_PERIOD_S * MOCAP_FORWARD_HZ)) == 0:
             problems = [f"no data from {name}" for name, ok in self._presence(p).items() if not ok]
             if tel is not None:
@@ -223,6 +254,15 @@ class Daemon:
 
     # --- flights ----------------------------------------------------------------------------
 
+    async def _open_backend(self, mission, stack) -> Backend:
+        """Open the backend off the event loop: the emulated one waits seconds for its process."""
+        backend_cm = open_backend(self.backend, self.cfg, mission, seed=self.seed, realtime=True, site=self.site)
+        if isinstance(stack, contextlib.AsyncExitStack):
+            backend = await asyncio.to_thread(backend_cm.__enter__)
+            stack.push_async_callback(asyncio.to_thread, backend_cm.__exit__, None, None, None)
+            return backend
+        return await asyncio.to_thread(stack.enter_context, backend_cm)
+
     async def _begin_flight(self, mission, takeover: bool = False) -> _Flight:
         self._busy_since = time.monotonic()
         try:
@@ -232,18 +272,11 @@ class Daemon:
             run_dir = self.runs_dir / f"{time.strftime('%Y%m%d-%H%M%S')}-{self._runs:03d}-{name}"
             run_dir.mkdir(parents=True, exist_ok=True)
             stack = contextlib.ExitStack()
-            backend = stack.enter_context(open_backend(self.backend, self.cfg, mission or self.scene_mission,
-                                                       seed=self.seed, realtime=True, site=self.site))
-            log = FlightLog(run_dir / "flight.mcap", metadata={
-                "mission": name, "controller": self.controller, "backend": self.backend, "seed": self.seed,
-                "output_mode": self.cfg.control.output_mode, "joint_mode": self.cfg.joints.mode, "vehicle": self.cfg.name,
-                "takeover": takeover})
-            companion = Companion(self.cfg, mission, backend.ports, controller=self.controller, log=log,
-                                  truth=backend.truth)
-            flight = _Flight(mission_id=name, companion=companion, run_dir=run_dir, takeover=takeover,
-                             truth=backend.truth_summary(self.cfg))
+            backend = await self._open_backend(mission or self.scene_mission, stack)
+            flight = _Flight(mission_id=name, mission=None if takeover else mission, backend=backend, stack=stack,
+                             run_dir=run_dir)
             self.flight = flight
-            flight.task = asyncio.create_task(self._fly(flight, stack))
+            flight.task = asyncio.create_task(self._fly(flight))
         except BaseException:
             self._busy_since = None
             raise
@@ -252,31 +285,37 @@ class Daemon:
         self.notifier.status(self._status_line())
         return flight
 
-    async def _fly(self, flight: _Flight, stack: contextlib.ExitStack) -> None:
-        from companion.app.runner import summarize
+    def _failed(self, flight: _Flight, outcome: str) -> dict:
+        """The summary of a flight that ended in an error (the log holds what it reached)."""
+        summary = {"mission": flight.mission_id, "outcome": outcome, "truth": flight.backend.truth_summary(self.cfg),
+                   "takeover": flight.takeover, "log": str(flight.run_dir / "flight.mcap")}
+        (flight.run_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
+        return summary
 
-        wall0 = time.monotonic()
+    def _flying(self, flight: _Flight, session: FlightSession) -> None:
+        flight.session = session
+        if flight.land_request is not None:
+            session.request_land(flight.land_request)
+
+    async def _fly(self, flight: _Flight) -> None:
+        from companion.app.runner import fly_session
+
         try:
-            with stack:
-                result = await flight.companion.run()
-            summary = summarize(result, mission=flight.mission_id, backend=self.backend, controller=self.controller,
-                                output_mode=self.cfg.control.output_mode, joint_mode=self.cfg.joints.mode, seed=self.seed,
-                                wall_time_s=time.monotonic() - wall0, log_path=flight.run_dir / "flight.mcap",
-                                truth=flight.truth)
+            summary = await fly_session(flight.backend, self.cfg, flight.mission, controller=self.controller,
+                                        seed=self.seed, run_dir=flight.run_dir,
+                                        started=lambda session: self._flying(flight, session))
         except AerograspError as exc:
-            summary = {"mission": flight.mission_id, "outcome": flight_failure(exc, flew=flight.companion.loop is not None),
-                       "truth": flight.truth, "log": str(flight.run_dir / "flight.mcap")}
+            flew = flight.session is not None and flight.session.loop is not None
+            summary = self._failed(flight, flight_failure(exc, flew=flew))
         except Exception as exc:
-            summary = {"mission": flight.mission_id, "outcome": f"error: {type(exc).__name__}: {exc}",
-                       "truth": flight.truth, "log": str(flight.run_dir / "flight.mcap")}
+            summary = self._failed(flight, f"error: {type(exc).__name__}: {exc}")
         finally:
             self._busy_since = time.monotonic()
-            if flight.companion.loop is not None:
-                self._ticks_before += flight.companion.loop.stats.ticks
-        summary["takeover"] = flight.takeover
-        (flight.run_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
+            if flight.session is not None and flight.session.loop is not None:
+                self._ticks_before += flight.session.loop.stats.ticks
+            await asyncio.to_thread(flight.stack.close)
         self.last_run = {"mission": flight.mission_id, "outcome": summary["outcome"], "run_dir": str(flight.run_dir),
-                         "events": [f"{t:7.2f} s {kind} {dumps_json_safe(d)}" for t, kind, d in flight.companion.events]}
+                         "events": [f"{t:7.2f} s {kind} {dumps_json_safe(d)}" for t, kind, d in flight.events]}
         self._say(f"end {flight.mission_id}: {summary['outcome']}")
         self.flight = None
         try:
@@ -296,24 +335,23 @@ class Daemon:
         ticks = self._ticks_before
         if self.idle is not None:
             ticks += self.idle.loop.stats.ticks
-        if self.flight is not None and self.flight.companion.loop is not None:
-            ticks += self.flight.companion.loop.stats.ticks
+        session = self.flight.session if self.flight is not None else None
+        if session is not None and session.loop is not None:
+            ticks += session.loop.stats.ticks
         return ticks
 
     async def _heartbeat(self) -> None:
         """Kick systemd only while the loops make progress (or a bounded hand-over runs)."""
         period = min(0.5, (self.notifier.watchdog_period_s or 2.0) / KICK_DIVISOR)
-        last = -1
+        gate = WatchdogGate()
         while True:
             ticks = self._ticks()
             now = time.monotonic()
-            handing_over = self._busy_since is not None and now - self._busy_since < TRANSITION_GRACE_S
-            if ticks > last or handing_over:
+            if gate.kick(now, ticks, self._busy_since):
                 self.notifier.watchdog()
             wall0, ticks0, _ = self._rate
             if now - wall0 >= 1.0:
                 self._rate = (now, ticks, (ticks - ticks0) / (now - wall0))
-            last = ticks
             await asyncio.sleep(period)
 
     # --- the control socket -----------------------------------------------------------------
@@ -327,7 +365,7 @@ class Daemon:
             if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= LOG_LINES:
                 return {"ok": False, "error": f"lines = {n!r}: must be an integer within [1, {LOG_LINES}]"}
             events = (self.last_run or {}).get("events", []) if self.flight is None else \
-                [f"{t:7.2f} s {kind} {dumps_json_safe(d)}" for t, kind, d in self.flight.companion.events]
+                [f"{t:7.2f} s {kind} {dumps_json_safe(d)}" for t, kind, d in self.flight.events]
             return {"ok": True, "daemon": list(self.lines)[-n:], "flight_events": events[-n:],
                     "run_dir": str(self.flight.run_dir) if self.flight else (self.last_run or {}).get("run_dir")}
         if cmd == "start":
@@ -335,13 +373,13 @@ class Daemon:
         if cmd == "abort":
             if self.flight is None:
                 return {"ok": False, "error": "nothing to abort: no mission is running"}
-            self.flight.companion.request_land("operator abort")
-            self._say(f"abort requested during {self.flight.companion.step}")
+            self._land_flight("operator abort")
+            self._say(f"abort requested during {self.flight.step}")
             return {"ok": True, "message": "landing now"}
         if cmd == "kill":
             if request.get("confirm") is not True:
                 return {"ok": False, "error": "kill needs \"confirm\": true (motors off: the vehicle falls)"}
-            ports = self.flight.companion.ports if self.flight else self.idle.ports if self.idle else None
+            ports = self.flight.backend.ports if self.flight else self.idle.ports if self.idle else None
             if ports is None:
                 return {"ok": False, "error": "no autopilot connected"}
             await ports.flight.kill()
@@ -354,7 +392,7 @@ class Daemon:
             return {"ok": False, "error": f"mission = {name!r}: must be a built-in mission name or a TOML path"}
         if self.flight is not None:
             return {"ok": False, "error": f"refused: mission {self.flight.mission_id} is running "
-                                          f"(step {self.flight.companion.step}); abort it or wait for it to land"}
+                                          f"(step {self.flight.step}); abort it or wait for it to land"}
         if self._busy_since is not None or self.idle is None or self._stopping.is_set():
             return {"ok": False, "error": "refused: the daemon is connecting devices or stopping; try again"}
         if self.idle.problems:
@@ -367,18 +405,19 @@ class Daemon:
 
     def status(self) -> dict:
         flight = self.flight
-        ports = flight.companion.ports if flight else self.idle.ports if self.idle else None
+        ports = flight.backend.ports if flight else self.idle.ports if self.idle else None
         state = "stopping" if self._stopping.is_set() else "flying" if flight else "idle" if self.idle else "connecting"
         out: dict[str, Any] = {"daemon": {"pid": os.getpid(), "backend": self.backend, "state": state,
                                           "uptime_s": time.monotonic() - self._started,
                                           "socket": str(self.socket_path)},
                                "mission": flight.mission_id if flight else None, "takeover": bool(flight and flight.takeover),
                                "last_run": {k: v for k, v in (self.last_run or {}).items() if k != "events"} or None}
+        session = flight.session if flight else None
         if flight:
-            c = flight.companion
-            out["step"] = c.step
-            out["failsafe"] = {"state": c.failsafe.state.value, "reason": c.failsafe.reason}
-            stats = c.loop.stats if c.loop is not None else None
+            out["step"] = flight.step
+            out["failsafe"] = {"state": session.failsafe.state.value, "reason": session.failsafe.reason} \
+                if session is not None else None
+            stats = session.loop.stats if session is not None and session.loop is not None else None
         else:
             out["step"] = "idle" if self.idle else state
             out["failsafe"] = None
@@ -386,13 +425,13 @@ class Daemon:
         out["loop"] = {**stats.as_dict(), "measured_hz": self._rate[2]} if stats else None
         out["preflight"] = {"problems": self.idle.problems} if self.idle and not flight else None
         out["devices"] = _devices(ports, self.cfg) if ports else None
-        out["estimator"] = _estimator(flight.companion.estimator, flight.companion._estimate) if flight \
-            else _estimator(self.idle.mocap.estimator, self.idle.estimate) if self.idle else None
+        core = session.core if session is not None else self.idle.core if self.idle and not flight else None
+        out["estimator"] = _estimator(core) if core is not None else None
         return out
 
     def _status_line(self, problems: list[str] | None = None) -> str:
         if self.flight:
-            return f"flying {self.flight.mission_id}: {self.flight.companion.step}"
+            return f"flying {self.flight.mission_id}: {self.flight.step}"
         problems = self.idle.problems if problems is None and self.idle else problems or []
         return "idle: ready to fly" if not problems else f"idle: preflight: {'; '.join(problems)}"
 
@@ -425,12 +464,13 @@ def _devices(p: Ports, cfg: VehicleConfig) -> dict:
     }
 
 
-def _estimator(estimator: StateEstimator, est: StateEstimate | None) -> dict:
+def _estimator(core: FlightCore) -> dict:
     """The mocap gate's counts, and the newest estimate once there is one."""
-    out: dict[str, Any] = {"mocap_gate": estimator.stats.as_dict()}
+    out: dict[str, Any] = {"mocap_gate": core.estimator.stats.as_dict()}
+    est = core.estimate
     if est is not None:
-        out.update(pose_age_s=est.pose_age_s, pos_enu_m=[float(v) for v in est.chi[:3]],
-                   rpy_rad=[float(v) for v in est.chi[3:6]], alpha_rad=[float(v) for v in est.chi[6:8]])
+        out.update(pose_age_s=est.pose_age_s, pos_enu_m=[float(v) for v in est.chi[Chi.POS]],
+                   rpy_rad=[float(v) for v in est.chi[Chi.RPY]], alpha_rad=[float(v) for v in est.chi[Chi.ALPHA]])
     return out
 
 

@@ -44,6 +44,7 @@ from matplotlib.figure import Figure
 from companion.errors import LogError, field_error
 from companion.runtime.flightlog import FlightRecord, dumps_json_safe, read_log, to_json_safe
 from companion.core.metrics import DOF_KEYS, in_report_units, rms_per_dof, tracking_error
+from companion.types import Chi
 
 
 # SRC: the paper's Table I (scenario 1) and Table II (scenario 2), in DOF_KEYS order.
@@ -72,7 +73,8 @@ DEFAULT_JOINT_MODE = "position"
 
 FIGURE_SIZE_IN = (8.0, 6.0)
 FIGURE_DPI = 100  # 800 × 600 px
-FIGURE_GROUPS = {"position": (0, 1, 2), "attitude": (3, 4, 5), "arm": (6, 7)}
+FIGURE_GROUPS = {"position": (Chi.X, Chi.Y, Chi.Z), "attitude": (Chi.ROLL, Chi.PITCH, Chi.YAW),
+                 "arm": (Chi.ALPHA1, Chi.ALPHA2)}
 
 
 def closed_by(output_mode: str, joint_mode: str) -> dict[str, str]:
@@ -303,8 +305,8 @@ def run_errors(record: FlightRecord, label: str | None = None, source: str = "es
         # The mission's roll/pitch reference is 0; the attitude the controller asked for is the one
         # to track (NaN on ticks without a command, e.g. an autopilot landing).
         _, i_t, i_cmd = np.intersect1d(t_s, command["t_s"], assume_unique=True, return_indices=True)
-        chi_ref[:, 3:5] = np.nan
-        chi_ref[i_t, 3:5] = command["rpy_des_rad"][i_cmd, :2]
+        chi_ref[:, Chi.ROLL_PITCH] = np.nan
+        chi_ref[i_t, Chi.ROLL_PITCH] = command["rpy_des_rad"][i_cmd, :2]
     flags = ref.get("tracked")
     tracked = _tracked_mask(record, t_s, flags[i_ref] if flags is not None else None)
     chi = state["chi"][i_state]

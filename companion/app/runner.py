@@ -17,15 +17,15 @@ from pathlib import Path
 from typing import Callable
 
 from companion import __version__
-from companion.runtime.session import Companion, RunResult
+from companion.runtime.session import FlightSession, RunResult
 from companion.config import SiteConfig, VehicleConfig, load_vehicle
 from companion.errors import ConfigError
 from companion.runtime.flightlog import FlightLog, dumps_json_safe
-from companion.app.report import (DOF_KEYS, closed_by_of, comparison_table, controller_comparison, find_logs, report_from_log,
+from companion.app.report import (DOF_KEYS, RUN_LOG_NAME, closed_by_of, comparison_table, controller_comparison, find_logs, report_from_log,
                      report_from_logs)
 from companion.app.report import paper_rows as _paper_rows
 from companion.app.outputs import prepare_output_dir
-from companion.app.wiring import open_backend, simulated_truth
+from companion.app.wiring import Backend, open_backend, simulated_truth
 
 RUNS_DIR = Path("runs")
 
@@ -58,36 +58,60 @@ def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = 
     vehicle_truth = simulated_truth(backend, truth, cfg, seed)  # a bad truth file stops here, before any output
     out_dir = prepare_output_dir("--out", out_dir if out_dir is not None else
                                  RUNS_DIR / f"{mission.id.replace(':', '-')}-{controller}-seed{seed}")
-    log_path = out_dir / "flight.mcap"
-    metadata = {"mission": mission.id, "controller": controller, "backend": backend, "seed": seed,
-                "output_mode": cfg.control.output_mode, "joint_mode": cfg.joints.mode, "software": __version__,
-                "vehicle": cfg.name}
-    wall0 = time.monotonic()
     with open_backend(backend, cfg, mission, seed=seed, realtime=realtime, site=site, truth=vehicle_truth) as be:
-        truth_summary = be.truth_summary(cfg)
-        if truth_summary is not None:
-            metadata["truth"] = truth_summary["kind"]
-        log = FlightLog(log_path, metadata=metadata)
-        companion = Companion(cfg, mission, be.ports, controller=controller, log=log, progress=progress, truth=be.truth)
-        result = asyncio.run(_run_with_signals(companion))
-        result.grasp.update(be.grasp_truth())
-    summary = summarize(result, mission=mission.id, backend=backend, controller=controller,
-                        output_mode=cfg.control.output_mode, joint_mode=cfg.joints.mode, seed=seed,
-                        wall_time_s=time.monotonic() - wall0, log_path=log_path, truth=truth_summary)
-    (out_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
-    report_from_log(log_path, out_dir)
-    return summary
+        return asyncio.run(_fly_with_signals(be, cfg, mission, controller=controller, seed=seed, run_dir=out_dir,
+                                             progress=progress))
 
 
-async def _run_with_signals(companion: Companion) -> RunResult:
+async def _fly_with_signals(be: Backend, cfg: VehicleConfig, mission, **kwargs) -> dict:
+    """SIGINT and SIGTERM land the flight (the daemon handles its own signals)."""
     loop = asyncio.get_running_loop()
+    sessions: list[FlightSession] = []
+
+    def land(why: str) -> None:
+        for session in sessions:
+            session.request_land(why)
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, companion.request_land, f"signal {signal.Signals(sig).name}")
+        loop.add_signal_handler(sig, land, f"signal {signal.Signals(sig).name}")
     try:
-        return await companion.run()
+        return await fly_session(be, cfg, mission, started=sessions.append, **kwargs)
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
+
+
+async def fly_session(be: Backend, cfg: VehicleConfig, mission, *, controller: str, seed: int, run_dir: Path,
+                      progress: Callable[[dict], None] | None = None,
+                      started: Callable[[FlightSession], None] | None = None) -> dict:
+    """Fly one :class:`FlightSession` on an open backend (``mission`` None: a takeover) and write
+    its run directory — ``flight.mcap``, ``summary.json`` and the figures — as ``run``,
+    ``compare`` and the daemon all do; returns the summary. ``started`` is handed the session
+    before it runs (to land it on a signal or a request)."""
+    log_path = run_dir / RUN_LOG_NAME
+    takeover = mission is None
+    mission_id = "takeover" if takeover else mission.id
+    truth_summary = be.truth_summary(cfg)
+    metadata = {"mission": mission_id, "controller": controller, "backend": be.name, "seed": seed,
+                "output_mode": cfg.control.output_mode, "joint_mode": cfg.joints.mode, "software": __version__,
+                "vehicle": cfg.name, "takeover": takeover}
+    if truth_summary is not None:
+        metadata["truth"] = truth_summary["kind"]
+    session = FlightSession(cfg, mission, be.ports, controller=controller, log=FlightLog(log_path, metadata=metadata),
+                            progress=progress, truth=be.truth)
+    if started is not None:
+        started(session)
+    wall0 = time.monotonic()
+    result = await session.run()
+    result.grasp.update(be.grasp_truth())
+    summary = summarize(result, mission=mission_id, backend=be.name, controller=controller,
+                        output_mode=cfg.control.output_mode, joint_mode=cfg.joints.mode, seed=seed,
+                        wall_time_s=time.monotonic() - wall0, log_path=log_path, truth=truth_summary)
+    summary["takeover"] = takeover
+    (run_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
+    if result.t_s.size:  # a takeover of a vehicle already down logs no tick: no figure to draw
+        await asyncio.to_thread(report_from_log, log_path, run_dir)
+    return summary
 
 
 def summarize(result: RunResult, *, mission: str, backend: str, controller: str, output_mode: str, joint_mode: str,

@@ -233,7 +233,7 @@ def simulated_truth(backend: str, truth, cfg: VehicleConfig, seed: int):
 @contextlib.contextmanager
 def open_backend(name: str, cfg: VehicleConfig, mission, seed: int = 0, realtime: bool = False,
                  site: SiteConfig | None = None, truth="randomized"):
-    """Yield the Backend for ``name``; its devices are closed by the Companion that uses them.
+    """Yield the Backend for ``name``; its devices are closed by the flight session that uses them.
     ``truth`` is the simulated vehicle's (see :func:`simulated_truth`)."""
     vehicle_truth = simulated_truth(name, truth, cfg, seed)
     if name == "sim":

@@ -14,7 +14,8 @@ filter details, so this is the design [ASM]:
 
 Without an IMU sample the translation filter runs a constant-velocity model. Pure and stepped:
 ``update(t_s, pose, imu, joints)`` returns a :class:`~companion.types.StateEstimate`; nothing here
-reads a clock or a device.
+reads a clock or a device. The noise figures and the gate's thresholds are the vehicle file's
+``[estimator]`` (:class:`~companion.config.EstimatorConfig`).
 
 **The mocap gate.** A frame is fused only if it could be the vehicle (each test's verdict is a
 :class:`PoseVerdict`, counted in :attr:`StateEstimator.stats`):
@@ -55,44 +56,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion import frames
-from companion.config import SafetyConfig
+from companion.config import EstimatorConfig, SafetyConfig
 from companion.types import ImuSample, JointState, PoseSample, StateEstimate
 
 _HISTORY_S = 0.25  # longest mocap latency that is replayed; older frames are applied as of now
-# χ²(3) quantile at 1 − 10⁻⁶: one false rejection per 2.3 h of 120 Hz frames if the noise model held
-CHI2_3DOF_GATE = 30.66
 QUATERNION_NORM_TOLERANCE = 0.01  # as the NatNet driver's: float32 unit quaternions are within 1e-7
-
-
-@dataclass(frozen=True)
-class EstimatorTuning:
-    """Noise figures of the filter and its mocap gate [ASM, matched to the default sensor models]."""
-
-    accel_noise_m_s2: float = 0.5  # process noise: IMU noise plus unmodelled forces
-    pos_noise_m: float = 0.001  # mocap position noise as seen by the filter
-    attitude_gain: float = 0.05  # complementary pull toward mocap per frame
-    gyro_bias_gain: float = 0.002
-    att_noise_rad: float = 0.005  # mocap attitude noise as seen by the gate: 3 × Motive's ≈ 0.1°, as pos_noise_m
-    gyro_drift_rad_s: float = 0.02  # attitude error the gyro accumulates per second without mocap (residual bias, scale)
-    # the filter's own prediction error, which the gate must admit: up to 5.6 mm at touchdown in the simulator
-    model_error_m: float = 0.003
-    # velocity error an IMU-driven prediction carries away from mocap (IMU latency, thrust transients), so
-    # the gate widens with the time since the last accepted pose; small enough that a 0.3 m jump stays
-    # out for over 1 s, past pose_lost_s
-    velocity_error_m_s: float = 0.04
-    # uncertainty of a frame's capture instant, which moves the measured pose along the vehicle's velocity
-    # and rotation: the driver stamps a frame when it reads it, so a busy host stamps it late (on the
-    # loaded emulated path a frame's innovation reaches 83 ms × its speed), and the network part of
-    # the latency is assumed, not measured
-    capture_time_error_s: float = 0.02
-    gate_chi2: float = CHI2_3DOF_GATE
-    # a frame that steps off the stream by less than this is still the vehicle: the loaded emulated
-    # stream steps up to 9 cm between consecutive frames, while a marker swap or a reflection moves the
-    # pose by more (the glitches that matter start at 0.2 m); below it the filter's gain bounds the harm
-    smallest_jump_m: float = 0.1
-    # 12 frames = 0.1 s at 120 Hz: long enough that a burst of glitches does not pass for a track, and
-    # the line fit gives the velocity to ≈ 0.01 m/s at 1 mm noise, at little delay once landing has begun
-    reacquire_frames: int = 12
 
 
 class PoseVerdict(enum.Enum):
@@ -138,8 +106,8 @@ class _Snapshot:
 
 
 class StateEstimator:
-    def __init__(self, tuning: EstimatorTuning | None = None, safety: SafetyConfig | None = None):
-        self.tuning = tuning or EstimatorTuning()
+    def __init__(self, tuning: EstimatorConfig | None = None, safety: SafetyConfig | None = None):
+        self.tuning = tuning or EstimatorConfig()
         self.safety = safety or SafetyConfig()
         self.stats = EstimatorStats()
         self.accepted_pose: PoseSample | None = None  # the newest frame the gate let through
@@ -322,8 +290,8 @@ class StateEstimator:
             err = -err
         small = 2.0 * err[1:4]  # rotation vector of the error, body frame
         self._q_wxyz = frames.quat_normalize(
-            frames.quat_multiply(self._q_wxyz, np.concatenate([[1.0], 0.5 * self.tuning.attitude_gain * small])))
-        self._gyro_bias -= self.tuning.gyro_bias_gain * small
+            frames.quat_multiply(self._q_wxyz, np.concatenate([[1.0], 0.5 * self.tuning.attitude_gain_per_frame * small])))
+        self._gyro_bias -= self.tuning.gyro_bias_gain_rad_s_per_rad * small
 
     # --- translation --------------------------------------------------------------------------
 

@@ -8,10 +8,11 @@ import math
 import numpy as np
 
 from companion.frames import wrap_angle
+from companion.types import Chi
 
 DOF_KEYS = ("x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg", "alpha1_deg", "alpha2_deg")
-_WRAPPED = (3, 4, 5)  # Euler angles wrap; joint angles do not
-_DEGREES = (3, 4, 5, 6, 7)
+_WRAPPED = Chi.RPY  # Euler angles wrap; joint angles do not
+_DEGREES = slice(Chi.ROLL, None)  # every angle, φ … α2
 
 
 def tracking_error(chi, chi_ref) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 An implementation registers itself with a *rig factory*: a zero-argument callable returning an
 async context manager that yields an :class:`ArmRig` (the port, started, plus a view of the
-truth it drives) and tears everything down afterwards. A test module then runs::
+truth it drives) and tears everything down afterwards. A test module then runs, with
+``run_check`` from ``tests.contract.runner``::
 
     @pytest.mark.parametrize("check", ARM_CHECKS, ids=lambda c: c.__name__)
     def test_arm_contract(check):
@@ -22,9 +23,7 @@ What the contract fixes (ports.ArmActuator says why):
 
 from __future__ import annotations
 
-import asyncio
 import math
-from contextlib import AbstractAsyncContextManager
 from dataclasses import dataclass
 from typing import Awaitable, Callable
 
@@ -46,17 +45,6 @@ class ArmRig:
     truth: Callable[[], JointState]  # the true joint state
     applied_goal: Callable[[], tuple[JointMode, np.ndarray] | None]  # what the servos were last told
     advance: Callable[[float], Awaitable[None]]  # let this much device time pass
-
-
-ArmRigFactory = Callable[[], AbstractAsyncContextManager[ArmRig]]
-
-
-def run_check(check: Callable[[ArmRig], Awaitable[None]], factory: ArmRigFactory) -> None:
-    async def main() -> None:
-        async with factory() as rig:
-            await check(rig)
-
-    asyncio.run(main())
 
 
 def _mode(rig: ArmRig) -> JointMode:

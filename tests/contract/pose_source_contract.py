@@ -141,12 +141,19 @@ class PoseSourceContract:
         async def scenario(rig: PoseSourceRig) -> None:
             await rig.source.start()
             rig.begin_tracking()
-            last = await wait_for_sample(rig)
+            await wait_for_sample(rig)
+            before = rig.source.latest()
             await rig.source.close()
             await rig.source.close()
             after = rig.source.latest()
-            assert after is None or after.t_s >= last.t_s
-            assert isinstance(rig.source.stats, LinkStats)
+            # after close a read returns None or the newest sample taken while open (frames may still have
+            # arrived during close), never anything else
+            assert after is None or (isinstance(after, PoseSample) and after.tracking_valid
+                                     and after.t_s >= before.t_s and after.frame_number >= before.frame_number)
+            counts = counters(rig.source.stats)
+            await rig.advance(12 * FRAME_PERIOD_S)  # the feed goes on streaming tracked frames
+            assert rig.source.latest() is after  # ... which a closed source no longer takes
+            assert isinstance(rig.source.stats, LinkStats) and counters(rig.source.stats) == counts
 
         run_with_rig(rig_factory, scenario)
 

@@ -1,7 +1,8 @@
 """The SpoolMotor contract: every implementation passes the same checks.
 
 Register an implementation with a zero-argument *rig factory* returning an async context
-manager that yields a :class:`SpoolRig` (the port, started, plus the truth it drives)::
+manager that yields a :class:`SpoolRig` (the port, started, plus the truth it drives), and run
+each check with ``run_check`` from ``tests.contract.runner``::
 
     @pytest.mark.parametrize("check", SPOOL_CHECKS, ids=lambda c: c.__name__)
     def test_spool_contract(check):
@@ -19,9 +20,7 @@ What the contract fixes (ports.SpoolMotor says why):
 
 from __future__ import annotations
 
-import asyncio
 import math
-from contextlib import AbstractAsyncContextManager
 from dataclasses import dataclass
 from typing import Awaitable, Callable
 
@@ -39,17 +38,6 @@ class SpoolRig:
     applied_duty: Callable[[], float]  # what the motor is driven at
     has_encoder: bool
     advance: Callable[[float], Awaitable[None]]
-
-
-SpoolRigFactory = Callable[[], AbstractAsyncContextManager[SpoolRig]]
-
-
-def run_check(check: Callable[[SpoolRig], Awaitable[None]], factory: SpoolRigFactory) -> None:
-    async def main() -> None:
-        async with factory() as rig:
-            await check(rig)
-
-    asyncio.run(main())
 
 
 async def _drive(rig: SpoolRig, duty: float, duration_s: float, period_s: float = 0.005) -> None:

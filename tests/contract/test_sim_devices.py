@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 from companion.config import load_vehicle, with_changes
-from companion.types import JointState, PoseSample
+from companion.types import Chi, JointState, PoseSample
 from sim.devices import LockstepClock, SimArm, SimFlightLink, SimPoseSource, SimSpool
 from sim.plant import Scene
 from sim.world import SimWorld
-from tests.contract import arm_contract, spool_contract
 from tests.contract.arm_contract import ARM_CHECKS, ArmRig
 from tests.contract.flight_link_contract import FLIGHT_LINK_CHECKS, LinkUnderTest
 from tests.contract.pose_source_contract import PoseSourceContract, PoseSourceRig
+from tests.contract.runner import run_check
 from tests.contract.spool_contract import SPOOL_CHECKS, SpoolRig
 
 pytestmark = pytest.mark.timeout(30)
@@ -93,7 +93,7 @@ def arm_rig_factory(mode: str):
         plant = world.plant
 
         def truth() -> JointState:
-            return JointState(t_s=plant.t_s, alpha_rad=plant.chi[6:8].copy(), dalpha_rad_s=plant.dchi[6:8].copy(),
+            return JointState(t_s=plant.t_s, alpha_rad=plant.chi[Chi.ALPHA].copy(), dalpha_rad_s=plant.dchi[Chi.ALPHA].copy(),
                               current_a=np.asarray(plant.joint_current_a, dtype=float).copy())
 
         def applied_goal():
@@ -113,7 +113,7 @@ def arm_rig_factory(mode: str):
 @pytest.mark.parametrize("mode", ["current", "position"])
 @pytest.mark.parametrize("check", ARM_CHECKS, ids=lambda c: c.__name__)
 def test_arm_contract(check, mode):
-    arm_contract.run_check(check, arm_rig_factory(mode))
+    run_check(check, arm_rig_factory(mode))
 
 
 # --- SpoolMotor ----------------------------------------------------------------------------------
@@ -132,4 +132,4 @@ async def sim_spool_rig():
 
 @pytest.mark.parametrize("check", SPOOL_CHECKS, ids=lambda c: c.__name__)
 def test_spool_contract(check):
-    spool_contract.run_check(check, sim_spool_rig)
+    run_check(check, sim_spool_rig)

@@ -18,7 +18,8 @@ from companion.types import DeviceFaultKind, JointCommand, JointMode
 from drivers.dynamixel_arm import DynamixelArm, Xm430Bus
 from sim.emulators import dynamixel as emu
 from sim.emulators.dynamixel import DynamixelEmulator, Xm430ArmModel, instruction_packet
-from tests.contract.arm_contract import ARM_CHECKS, ArmRig, run_check
+from tests.contract.arm_contract import ARM_CHECKS, ArmRig
+from tests.contract.runner import run_check
 
 pytestmark = pytest.mark.timeout(10)
 

@@ -18,7 +18,8 @@ from companion.types import DeviceFaultKind
 from drivers import jrk_spool as jrk
 from drivers.jrk_spool import JrkSpool
 from sim.emulators.jrk import JrkG2Emulator, SpoolBench
-from tests.contract.spool_contract import SPOOL_CHECKS, SpoolRig, run_check
+from tests.contract.runner import run_check
+from tests.contract.spool_contract import SPOOL_CHECKS, SpoolRig
 
 pytestmark = pytest.mark.timeout(10)
 

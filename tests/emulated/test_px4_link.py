@@ -373,7 +373,7 @@ def test_end_to_end_the_controller_flies_through_the_wire():
     async def scenario():
         async with emulated(cfg=cfg) as (h, emulator, clock):
             world, lock = emulator.world, emulator.world_lock
-            estimator, controller = StateEstimator(), make_controller("pid", cfg)
+            estimator, controller = StateEstimator(tuning=cfg.estimator, safety=cfg.safety), make_controller("pid", cfg)
 
             def estimate(t_s):
                 with lock:  # the mocap model's frames, moved from world time onto the loop's clock

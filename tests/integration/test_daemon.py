@@ -3,7 +3,7 @@ pace), and against the emulators for the restart test.
 
 The takeover of a vehicle already in the air is tested twice: through the daemon, SIGKILLed in
 flight and restarted against the emulators (a separate process that outlives it, as the vehicle
-does), and at the Companion level with a simulated world that starts hovering.
+does), and at the flight session level with a simulated world that starts hovering.
 """
 
 import asyncio
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.runtime.session import Companion
+from companion.runtime.session import FlightSession
 from companion.config import load_vehicle
 from companion.app.control_socket import MAX_REQUEST_BYTES, request
 from companion.runtime.flightlog import read_log
@@ -183,16 +183,9 @@ def takeover_in_sim(mode: FlightMode, height_m: float = 1.0):
             await original_command()
 
         setattr(backend.ports.flight, command, recorded)
-    companion = Companion(cfg, None, backend.ports, truth=backend.truth)
-    heights = []
-    original = companion._record
-
-    def record(t_s, est, *rest):
-        heights.append(float(backend.truth()[0][2]))
-        original(t_s, est, *rest)
-
-    companion._record = record
-    return asyncio.run(companion.run()), heights, sent, world
+    result = asyncio.run(FlightSession(cfg, None, backend.ports, truth=backend.truth).run())
+    heights = [float(z) for z in result.chi_true[:, 2]]  # the true height at every tick the session recorded
+    return result, heights, sent, world
 
 
 def test_a_takeover_never_interrupts_a_landing_the_autopilot_flies():
@@ -207,7 +200,7 @@ def test_a_takeover_that_finds_the_vehicle_already_disarmed_ends_without_flying(
     cfg = load_vehicle()
     mission = load_mission(HOVER, vehicle=cfg)
     backend = sim_backend(cfg, mission, seed=3)
-    result = asyncio.run(Companion(cfg, None, backend.ports, truth=backend.truth).run())
+    result = asyncio.run(FlightSession(cfg, None, backend.ports, truth=backend.truth).run())
     assert result.outcome == "takeover: already on the ground"
     assert [k for _, k, _ in result.events] == ["takeover"]
     assert not backend.world.commander.armed

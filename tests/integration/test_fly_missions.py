@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.runtime.session import Companion
+from companion.runtime.session import FlightSession
 from companion.app.cli import main
 from companion.config import load_vehicle
 from companion.runtime.flightlog import read_log
@@ -104,7 +104,7 @@ def _fly_when_airborne(mission, act, seed=0):
     """Fly on the sim backend; ``act(world, companion)`` once, when the vehicle first passes
     AIRBORNE_M. Returns (result, world, the instant it acted)."""
     backend = sim_backend(CFG, mission, seed)
-    companion = Companion(CFG, mission, backend.ports, truth=backend.truth)
+    companion = FlightSession(CFG, mission, backend.ports, truth=backend.truth)
     world = backend.world
     acted_s = []
 

@@ -233,16 +233,16 @@ PRINTED_ROWS = {"moment_feedforward": False, "attitude_integrator": False}  # de
 def test_departure_3_gains_per_unit_inertia_on_position_and_joints_as_printed_on_attitude():
     """τ = D·(printed law), D = diag M̂ at hover with the arm at (0°, 90°) on x, y, z, α1, α2 and 1
     on φ, θ, ψ; ``attitude_gain_units = "inertia"`` is the previous rule, D = diag M̂ throughout."""
-    d = gain_scale(per_axis())
+    d = gain_scale(per_axis().control.adaptive, NOMINAL)
     np.testing.assert_allclose(d[:3], CFG.control.nominal_mass_kg, rtol=1e-9)
     np.testing.assert_array_equal(d[3:6], 1.0)
     np.testing.assert_allclose(d[6:], M_HAT[6:], rtol=1e-12)
-    np.testing.assert_allclose(gain_scale(per_axis(attitude_gain_units="inertia")), M_HAT, rtol=1e-12)
-    np.testing.assert_array_equal(gain_scale(cfg_with("torque")), np.ones(8))  # "physical": the printed law
+    np.testing.assert_allclose(gain_scale(per_axis(attitude_gain_units="inertia").control.adaptive, NOMINAL), M_HAT, rtol=1e-12)
+    np.testing.assert_array_equal(gain_scale(cfg_with("torque").control.adaptive, NOMINAL), np.ones(8))  # "physical": the printed law
     for cfg in (per_axis(**PRINTED_ROWS), per_axis(attitude_gain_units="inertia", **PRINTED_ROWS)):
         printed = make_controller("adaptive", cfg_with("torque")).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
         scaled = make_controller("adaptive", cfg).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
-        np.testing.assert_allclose(scaled.tau, gain_scale(cfg) * printed.tau, rtol=1e-12)
+        np.testing.assert_allclose(scaled.tau, gain_scale(cfg.control.adaptive, NOMINAL) * printed.tau, rtol=1e-12)
 
 
 def test_departure_3_why_per_unit_of_inertia_the_attitude_rows_cannot_hold_the_folded_arm():

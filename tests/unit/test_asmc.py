@@ -151,7 +151,7 @@ def test_the_gain_rule_per_axis_scales_the_asmcs_k_as_the_papers_lambda():
     stiff = make_controller("asmc", per_axis(lam=tuple(2 * LAM))).update(0.0, CHI, DCHI, CHI_D, DCHI_D, DDCHI_D)
     ref, dref, _ = _first_step_reference()
     s = (DCHI - dref) + PHI * (CHI - ref)
-    d = gain_scale(cfg)
+    d = gain_scale(cfg.control.adaptive, NOMINAL)
     np.testing.assert_array_equal(d[3:6], 1.0)  # the attitude rows as printed
     np.testing.assert_allclose(stiff.tau - base.tau, -d * LAM * s, rtol=1e-9, atol=1e-12)
 

@@ -5,7 +5,7 @@ import re
 
 import pytest
 
-from companion.config import load_vehicle, parse_vehicle, vehicle_path, with_changes
+from companion.config import EstimatorConfig, load_vehicle, parse_vehicle, vehicle_path, with_changes
 from companion.errors import ConfigError
 
 
@@ -16,6 +16,7 @@ def test_shipped_vehicle_loads_with_the_papers_gains():
     assert cfg.control.adaptive.nu == (2.0, 5.0, 5.0)
     assert cfg.total_mass_kg == pytest.approx(2.89)
     assert cfg.payload.mass_kg == 0.2
+    assert cfg.estimator == EstimatorConfig()  # the file's [estimator] is the estimator's default tuning
 
 
 def test_every_number_in_the_shipped_file_says_where_it_comes_from():
@@ -36,6 +37,10 @@ def test_every_number_in_the_shipped_file_says_where_it_comes_from():
     ({"joints": {"alpha1_limits_rad": [1.0, 0.5]}}, "joints.alpha1_limits_rad"),
     ({"sim": {"physics_rate_hz": 1100.0}}, "must be an integer multiple of loop.rate_hz = 200"),
     ({"safety": {"pose_stale_s": 0.8}}, "safety.pose_lost_s = 0.75: must exceed pose_stale_s"),
+    ({"estimator": {"gate_chi2": math.nan}}, "estimator.gate_chi2 = nan: must be finite"),
+    ({"estimator": {"pos_noise_m": 0.0}}, "estimator.pos_noise_m = 0.0: must be within [1e-06, 0.1]"),
+    ({"estimator": {"reacquire_frames": 1}}, "estimator.reacquire_frames = 1: must be within [2, 1200]"),
+    ({"estimator": {"reacquire_frames": 12.0}}, "estimator.reacquire_frames = 12.0: must be an integer"),
 ])
 def test_bad_values_are_rejected_naming_the_field(data, message):
     with pytest.raises(ConfigError) as err:

@@ -6,10 +6,9 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from companion.runtime.session import MocapForwarder
 from companion.config import load_vehicle
 from companion.app.daemon import Daemon, _estimator, format_status
-from companion.core.estimation import StateEstimator
+from companion.core.flight_core import FlightCore
 from companion.types import PoseSample
 
 FRAME_S = 0.02  # one frame per idle tick (50 Hz)
@@ -40,9 +39,9 @@ def test_idle_forwards_only_frames_the_gate_accepts_and_status_counts_the_rest(t
     cfg = load_vehicle()
     daemon = Daemon(cfg, backend="sim", socket_path=tmp_path / "s.sock", runs_dir=tmp_path, scene_mission=None)
     link, stream = RecordingLink(), Stream()
-    ports = SimpleNamespace(pose=stream, flight=link, arm=SimpleNamespace(latest=lambda: None))
-    daemon.idle = SimpleNamespace(ports=ports, estimate=None,
-                                  mocap=MocapForwarder(StateEstimator(safety=cfg.safety), link))
+    no_device = SimpleNamespace(latest=lambda: None, fault=None)
+    ports = SimpleNamespace(pose=stream, flight=link, arm=no_device, spool=no_device)
+    daemon.idle = SimpleNamespace(ports=ports, core=FlightCore(cfg, None))
     glitch_frame = 30
 
     # on absolute deadlines a wake-up is never early, but up to a millisecond late: a late tick then
@@ -61,7 +60,7 @@ def test_idle_forwards_only_frames_the_gate_accepts_and_status_counts_the_rest(t
     assert glitch_frame not in sent_frames
     assert sent_frames == [n for n in range(60) if n != glitch_frame]  # every other frame: 50 Hz to PX4
     assert max(abs(p.pos_enu_m[0]) for p in link.sent) == 0.0
-    status = _estimator(daemon.idle.mocap.estimator, daemon.idle.estimate)
+    status = _estimator(daemon.idle.core)
     assert status["mocap_gate"]["rejected"] == 1 and status["mocap_gate"]["accepted"] == 59
     assert abs(status["pos_enu_m"][0]) < 0.01
     line = format_status({"daemon": {"pid": 1, "backend": "sim", "state": "idle", "uptime_s": 1.0}, "mission": None,

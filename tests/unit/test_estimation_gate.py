@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from companion import frames
-from companion.config import MocapSensorConfig, SafetyConfig
-from companion.core.estimation import EstimatorTuning, PoseVerdict, StateEstimator, gate_distance_sq, is_pose, reachable
+from companion.config import EstimatorConfig, MocapSensorConfig, SafetyConfig
+from companion.core.estimation import PoseVerdict, StateEstimator, gate_distance_sq, is_pose, reachable
 from companion.frames import rotation_vector
 from companion.types import ImuSample, PoseSample
 
@@ -18,7 +18,7 @@ MOCAP = MocapSensorConfig()
 FRAME_S = 1.0 / MOCAP.rate_hz
 TICK_S = 1.0 / 200.0
 HOVER_ENU_M = np.array([0.2, -0.1, 1.0])
-N_REACQUIRE = EstimatorTuning().reacquire_frames
+N_REACQUIRE = EstimatorConfig().reacquire_frames
 
 
 def hover(t_s):

@@ -37,11 +37,12 @@ def test_euler_rate_matrix_maps_euler_rates_to_body_rates():
 def test_enu_ned_and_flu_frd():
     np.testing.assert_array_equal(frames.enu_to_ned(np.array([1.0, 2.0, 3.0])), [2.0, 1.0, -3.0])
     np.testing.assert_array_equal(frames.flu_to_frd(np.array([1.0, 2.0, 3.0])), [1.0, -2.0, -3.0])
-    # nose east (ENU yaw 0) is heading 90° in NED; nose north (ENU yaw 90°) is heading 0
-    for yaw_enu, heading in ((0.0, 90.0), (90.0, 0.0), (180.0, -90.0)):
+    # nose east (ENU yaw 0) is heading 90° in NED; nose north (ENU yaw 90°) is heading 0; nose south
+    # is heading ±180°, one angle written two ways: headings are compared on the circle
+    for yaw_enu, heading in ((0.0, 90.0), (90.0, 0.0), (180.0, -90.0), (-90.0, 180.0)):
         q_ned = frames.quat_enu_flu_to_ned_frd(frames.euler_zyx_to_quat(np.radians([0.0, 0.0, yaw_enu])))
-        assert np.degrees(frames.quat_to_euler_zyx(q_ned)[2]) == pytest.approx(heading, abs=1e-9) or \
-            abs(abs(heading) - 180) < 1e-9
+        heading_error = frames.wrap_angle(frames.quat_to_euler_zyx(q_ned)[2] - np.radians(heading))
+        assert heading_error == pytest.approx(0.0, abs=1e-9), (yaw_enu, heading)
     q = frames.euler_zyx_to_quat(RPY)
     back = frames.quat_ned_frd_to_enu_flu(frames.quat_enu_flu_to_ned_frd(q))
     np.testing.assert_allclose(np.abs(np.sum(back * q, axis=-1)), 1.0, atol=1e-12)

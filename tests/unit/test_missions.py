@@ -9,6 +9,7 @@ import pytest
 from companion.config import load_vehicle
 from companion.errors import InputRejected, MissionError
 from companion.model import ModelParams, UamModel
+from companion.types import Chi
 from missions import builtin_missions, load_mission
 from missions.schema import parse_mission, parse_mission_text
 from missions.sequencer import ACTIONS, MissionSequencer, validate_timeline
@@ -315,16 +316,16 @@ def test_sequencer_flies_pick_and_place_with_a_smooth_reference():
     assert seq.tracked_window_s == (pytest.approx(4.0), pytest.approx(_first(actions, "land_started")))
     chi = np.array([r.chi for r in refs])
     dchi = np.array([r.dchi for r in refs])
-    assert np.all(chi[:, 3:5] == 0.0) and np.all(chi[:, 5] == 0.0)
+    assert np.all(chi[:, Chi.ROLL_PITCH] == 0.0) and np.all(chi[:, Chi.YAW] == 0.0)
     np.testing.assert_allclose(chi[0], _start(m))  # no jump at the start
-    assert chi[-1][2] == pytest.approx(FLOOR_Z_M)
+    assert chi[-1][Chi.Z] == pytest.approx(FLOOR_Z_M)
     dt = np.diff(t)[:, None]
     lim = m.limits
-    assert np.max(np.linalg.norm(np.diff(chi[:, :3], axis=0), axis=1)) <= lim.max_speed_m_s * 0.01 * 1.001
-    assert np.max(np.linalg.norm(np.diff(dchi[:, :3], axis=0) / dt, axis=1)) <= lim.max_accel_m_s2 * 1.001
-    assert np.max(np.abs(np.diff(chi[:, 6:8], axis=0))) <= lim.max_joint_speed_rad_s * 0.01 * 1.001
+    assert np.max(np.linalg.norm(np.diff(chi[:, Chi.POS], axis=0), axis=1)) <= lim.max_speed_m_s * 0.01 * 1.001
+    assert np.max(np.linalg.norm(np.diff(dchi[:, Chi.POS], axis=0) / dt, axis=1)) <= lim.max_accel_m_s2 * 1.001
+    assert np.max(np.abs(np.diff(chi[:, Chi.ALPHA], axis=0))) <= lim.max_joint_speed_rad_s * 0.01 * 1.001
     at_pick = chi[np.searchsorted(t, 11.0)]
-    np.testing.assert_allclose(at_pick[:3], [-0.8, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(at_pick[Chi.POS], [-0.8, 0.0, 1.0], atol=1e-12)
 
 
 def test_a_late_grasp_shifts_every_later_step():
@@ -343,9 +344,9 @@ def test_grasp_timeout_aborts_to_a_vertical_landing_from_the_wait():
     assert _first(actions, "grasp_timeout_abort") == pytest.approx(14.0)
     assert "release_start" not in [a for _, a in actions]
     landing = np.array([r.chi for r, ti in zip(refs, t) if ti >= 14.0])
-    np.testing.assert_allclose(landing[:, 0], -0.8, atol=1e-12)
-    np.testing.assert_allclose(landing[:, 6:8], np.tile([RAD(45), RAD(35)], (len(landing), 1)), atol=1e-12)
-    assert landing[-1, 2] == pytest.approx(FLOOR_Z_M)
+    np.testing.assert_allclose(landing[:, Chi.X], -0.8, atol=1e-12)
+    np.testing.assert_allclose(landing[:, Chi.ALPHA], np.tile([RAD(45), RAD(35)], (len(landing), 1)), atol=1e-12)
+    assert landing[-1, Chi.Z] == pytest.approx(FLOOR_Z_M)
     assert seq.tracked_window_s[1] == pytest.approx(14.0)
     assert seq.finished and not seq.landing
     assert seq.current_reference() is refs[-1]
@@ -365,13 +366,13 @@ def test_swoop_descends_at_the_papers_axis_rates_through_the_corner(case, v):
     _, t, refs, actions = _fly(m, band=lambda t: t >= 7.5 if case == "case1" else t >= 8.6, dt_s=0.002, t_end_s=12.0)
     steps = np.array([r.step for r in refs])
     descent = np.flatnonzero(steps == "descent")
-    vel = np.array([refs[i].dchi[:3] for i in descent])
+    vel = np.array([refs[i].dchi[Chi.POS] for i in descent])
     cruising = vel[len(vel) // 2: -2]
     np.testing.assert_allclose(cruising, np.tile([-v, 0.0, -v], (len(cruising), 1)), atol=1e-12)
     corner = refs[descent[-1] + 1]  # the first tick of the ascent, right after the corner
     assert corner.step == "ascent"
-    np.testing.assert_allclose(corner.chi[:3], [0.2, 0.0, 0.48], atol=2 * v * 0.002)
-    np.testing.assert_allclose(np.array([r.chi[6:8] for r in refs]), np.tile([0.0, RAD(90)], (len(refs), 1)), atol=1e-12)
+    np.testing.assert_allclose(corner.chi[Chi.POS], [0.2, 0.0, 0.48], atol=2 * v * 0.002)
+    np.testing.assert_allclose(np.array([r.chi[Chi.ALPHA] for r in refs]), np.tile([0.0, RAD(90)], (len(refs), 1)), atol=1e-12)
     assert "grasped" in [a for _, a in actions]
 
 
@@ -398,7 +399,7 @@ def test_takeoff_turns_to_the_mission_heading_and_arm_to_its_start_pose():
     seq, t, refs, _ = _fly(m, band=lambda t: t >= 11.5, start=start, t_end_s=5.0)
     np.testing.assert_allclose(refs[0].chi, start, atol=1e-12)
     end_of_takeoff = refs[np.searchsorted(t, 4.0)].chi
-    assert end_of_takeoff[5] == 0.0 and end_of_takeoff[7] == pytest.approx(RAD(110.0))
+    assert end_of_takeoff[Chi.YAW] == 0.0 and end_of_takeoff[Chi.ALPHA2] == pytest.approx(RAD(110.0))
 
 
 def test_sequencer_refuses_a_start_away_from_the_missions_and_bad_input():

@@ -13,6 +13,7 @@ import pytest
 from companion.config import load_vehicle
 from companion.errors import ConfigError
 from companion.model import ModelParams, UamModel
+from companion.types import Chi
 
 REPO = Path(__file__).resolve().parents[2]
 CFG = load_vehicle()
@@ -46,7 +47,7 @@ def test_mass_matrix_ignores_position_and_translational_block_is_total_mass(para
     model = UamModel(params)
     chi, _ = random_states(np.random.default_rng(2), 20)
     moved = chi.copy()
-    moved[:, 0:3] += np.random.default_rng(3).normal(0, 5, (20, 3))
+    moved[:, Chi.POS] += np.random.default_rng(3).normal(0, 5, (20, 3))
     m = model.mass_matrix(chi)
     assert np.array_equal(m, model.mass_matrix(moved))
     assert np.allclose(m[:, 0:3, 0:3], params.total_mass_kg * np.eye(3), rtol=0, atol=1e-15)
@@ -104,8 +105,8 @@ def test_body_wrench_form_matches_generalised_forces():
     rng = np.random.default_rng(8)
     chi, dchi = random_states(rng, 10)
     force, torque, joints = rng.normal(0, 5, (10, 3)), rng.normal(0, 1, (10, 3)), rng.normal(0, 1, (10, 2))
-    tau = np.concatenate([np.einsum("nij,nj->ni", euler_zyx_to_rotmat(chi[:, 3:6]), force),
-                          np.einsum("nji,nj->ni", euler_rate_matrix(chi[:, 3:6]), torque), joints], axis=1)
+    tau = np.concatenate([np.einsum("nij,nj->ni", euler_zyx_to_rotmat(chi[:, Chi.RPY]), force),
+                          np.einsum("nji,nj->ni", euler_rate_matrix(chi[:, Chi.RPY]), torque), joints], axis=1)
     assert np.abs(model.forward_dynamics_body(chi, dchi, force, torque, joints)
                   - model.forward_dynamics(chi, dchi, tau)).max() < 1e-9
 
@@ -135,7 +136,7 @@ def test_energy_is_conserved_in_free_motion():
         drift = max(drift, abs(sum(model.energy(chi, dchi)) - e0))
     assert abs(e0) > 10.0
     assert drift < 1e-8
-    assert abs(chi[2] - 1.0) > 0.5  # it really fell: gravity did work on the kinetic energy
+    assert abs(chi[Chi.Z] - 1.0) > 0.5  # it really fell: gravity did work on the kinetic energy
 
 
 # --- the pinocchio oracle --------------------------------------------------------------------------
@@ -196,13 +197,13 @@ def test_arm_angle_conventions():
     shoulder = np.array(p.shoulder_offset_m)
     level = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     tip, _ = model.tip_pose(level)
-    assert np.allclose(tip, level[0:3] + shoulder + [0, 0, -(p.link1_length_m + p.link2_length_m)])
+    assert np.allclose(tip, level[Chi.POS] + shoulder + [0, 0, -(p.link1_length_m + p.link2_length_m)])
     swung = level.copy()
-    swung[6:8] = [np.pi / 2, -np.pi / 2]  # link 1 horizontal backwards, link 2 straight down again
+    swung[Chi.ALPHA] = [np.pi / 2, -np.pi / 2]  # link 1 horizontal backwards, link 2 straight down again
     tip, _ = model.tip_pose(swung)
-    assert np.allclose(tip, level[0:3] + shoulder + [-p.link1_length_m, 0, -p.link2_length_m])
+    assert np.allclose(tip, level[Chi.POS] + shoulder + [-p.link1_length_m, 0, -p.link2_length_m])
     small = level.copy()
-    small[6] = 0.1
+    small[Chi.ALPHA1] = 0.1
     assert model.tip_pose(small)[0][0] < model.tip_pose(level)[0][0]
 
 

@@ -4,10 +4,12 @@ and fuzzing of the client's datagram handler."""
 
 from __future__ import annotations
 
+import importlib.util
 import itertools
 import math
 import socket
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +27,7 @@ VERSIONS = [(3, 0), (3, 1), (4, 0), (4, 1), (4, 2)]
 SERVER = ("127.0.0.1", 1510)
 FREQ_HZ = 10_000_000
 BIG_TICKS = 2 ** 40 + 55_600  # above 2**32: a 4-byte read of the u64 would lose the top
+LINK_RATES = Path(__file__).resolve().parents[2] / "benchmarks" / "link_rates.py"
 
 
 # --- the reference layout, written out field by field ------------------------------------------
@@ -622,7 +625,11 @@ def test_client_settings_are_validated():
 
 
 def test_decode_benchmark_reports_every_version():
+    # the benchmark is a script, not a package module: load it from its file
+    spec = importlib.util.spec_from_file_location("link_rates", LINK_RATES)
+    link_rates = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(link_rates)
     sessions = {f"{v[0]}.{v[1]}": emulator.recorded_session(v, 30) for v in VERSIONS}
-    rows = natnet.decode_benchmark(sessions)
+    rows = link_rates.decode_benchmark(sessions)
     assert [r["version"] for r in rows] == list(sessions)
     assert all(r["samples"] == r["frames"] == 30 and r["rejected"] == 0 and r["decode_us"] > 0 for r in rows)

@@ -9,7 +9,7 @@ import pytest
 
 from companion.config import load_vehicle, with_changes
 from companion.errors import InputRejected
-from companion.types import JointMode
+from companion.types import Chi, JointMode
 from sim.gripper import BandState, SceneObject
 from sim.plant import FOOT_POSITIONS_BODY_M, ROTOR_YAW_SIGN, Plant, Scene
 
@@ -37,7 +37,7 @@ def test_hover_equilibrium_keeps_altitude():
     plant.set_rotor_thrust_cmd(np.full(4, WEIGHT_N / 4))
     plant.step(500)
     assert not plant.on_ground
-    assert abs(plant.ddchi[2]) < 1e-9
+    assert abs(plant.ddchi[Chi.Z]) < 1e-9
     assert np.abs(plant.chi - np.array([0, 0, 1.0, 0, 0, 0, 0, 0])).max() < 1e-9
     assert plant.specific_force_flu_m_s2 == pytest.approx([0.0, 0.0, 9.80665], abs=1e-9)
 
@@ -50,7 +50,7 @@ def test_resting_on_the_floor_stays_put():
     plant.step(1000)
     assert plant.on_ground
     assert 0.0 > feet_z(plant).min() > -0.005  # loaded, penetration bounded (mm)
-    assert np.abs(plant.chi[0:2] - settled[0:2]).max() < 1e-6  # no creep
+    assert np.abs(plant.chi[Chi.XY] - settled[Chi.XY]).max() < 1e-6  # no creep
     assert np.abs(plant.dchi).max() < 1e-6
     assert plant.specific_force_flu_m_s2[2] == pytest.approx(9.80665, rel=1e-3)
     assert "liftoff" not in kinds(plant)
@@ -58,17 +58,17 @@ def test_resting_on_the_floor_stays_put():
 
 def test_thrust_above_weight_takes_off_and_below_lands():
     plant = Plant(CALM, Scene(start_alpha_rad=HANGING))
-    rest_z = plant.chi[2]
+    rest_z = plant.chi[Chi.Z]
     plant.set_rotor_thrust_cmd(np.full(4, 1.3 * WEIGHT_N / 4))
     plant.step(500)
-    assert not plant.on_ground and plant.chi[2] > rest_z + 0.15
+    assert not plant.on_ground and plant.chi[Chi.Z] > rest_z + 0.15
     assert kinds(plant).count("liftoff") == 1
     plant.set_rotor_thrust_cmd(np.full(4, 0.7 * WEIGHT_N / 4))
     plant.step(2500)
     assert plant.on_ground and "touchdown" in kinds(plant)
     plant.set_rotor_thrust_cmd(np.zeros(4))
     plant.step(1000)
-    assert plant.chi[2] == pytest.approx(rest_z, abs=1e-3)
+    assert plant.chi[Chi.Z] == pytest.approx(rest_z, abs=1e-3)
     assert np.abs(plant.dchi).max() < 1e-3
 
 
@@ -122,8 +122,8 @@ def test_position_mode_holds_the_goal():
     goal = np.array([0.3, 1.5])
     plant.set_joint_goal(JointMode.POSITION, goal)
     plant.step(1500)
-    assert np.abs(plant.chi[6:8] - goal).max() < math.radians(3)  # proportional only: a small gravity sag
-    assert np.abs(plant.dchi[6:8]).max() < 1e-3
+    assert np.abs(plant.chi[Chi.ALPHA] - goal).max() < math.radians(3)  # proportional only: a small gravity sag
+    assert np.abs(plant.dchi[Chi.ALPHA]).max() < 1e-3
 
 
 # --- wind ---------------------------------------------------------------------------------------------
@@ -156,7 +156,7 @@ def _vertical_accel(cfg, z_m, alpha=HANGING):
     plant = Plant(cfg, Scene(start_pos_enu_m=(0.0, 0.0, z_m), start_alpha_rad=alpha))
     plant.set_rotor_thrust_cmd(np.full(4, WEIGHT_N / 4))
     plant.step(1)
-    return plant.ddchi[2]
+    return plant.ddchi[Chi.Z]
 
 
 def test_ground_effect_lifts_by_cheeseman_bennett_near_the_floor():
@@ -199,11 +199,11 @@ def test_servo_flex_and_backlash_lie_outside_the_encoder():
     plant.set_joint_goal(JointMode.POSITION, np.array([1.2, 0.3]))
     plant.step(2000)
     motor = plant.joint_current_a * CFG.joints.torque_constant_nm_per_a
-    expected = plant.chi[6:8] + 0.02 * motor + 0.002 * np.tanh(motor / 0.02)
+    expected = plant.chi[Chi.ALPHA] + 0.02 * motor + 0.002 * np.tanh(motor / 0.02)
     np.testing.assert_allclose(plant.servo_angle_rad, expected, atol=1e-4)
     # the servo holds its own shaft at the goal; the link sags below it by the flex
-    assert abs(plant.servo_angle_rad[0] - 1.2) < abs(plant.chi[6] - 1.2)
-    assert abs(plant.chi[6] - plant.servo_angle_rad[0]) > math.radians(0.3)
+    assert abs(plant.servo_angle_rad[0] - 1.2) < abs(plant.chi[Chi.ALPHA1] - 1.2)
+    assert abs(plant.chi[Chi.ALPHA1] - plant.servo_angle_rad[0]) > math.radians(0.3)
 
 
 def test_a_forward_centre_of_mass_pitches_the_nose_down_under_equal_thrusts():
@@ -216,7 +216,7 @@ def test_a_forward_centre_of_mass_pitches_the_nose_down_under_equal_thrusts():
     plant.set_rotor_thrust_cmd(np.full(4, WEIGHT_N / 4))
     plant.step(1)
     # the rotors' centre lies 1 cm behind the COM: τy = 4 · f · 1 cm, θ > 0 is nose down
-    assert plant.ddchi[4] > 0.0 and abs(plant.ddchi[3]) < 1e-9
+    assert plant.ddchi[Chi.PITCH] > 0.0 and abs(plant.ddchi[Chi.ROLL]) < 1e-9
     np.testing.assert_allclose(plant.frame_centre_enu_m, plant.pos_enu_m - [offset, 0.0, 0.0], atol=1e-6)
 
 
@@ -254,7 +254,7 @@ def test_band_kinematics_match_the_model():
     assert np.abs(plant._matrix(axes) - r_band).max() < 1e-14
     assert np.abs(np.stack(vel, -1) - np.einsum("nij,nj->ni", jac, dchi)).max() < 1e-13
     r = np.stack(rot, -1).reshape(n, 3, 3)
-    assert np.abs(chi[:, 0:3] + np.einsum("nij,nj->ni", r, np.stack([tip_body[0], 0 * tip_body[0], tip_body[1]], -1))
+    assert np.abs(chi[:, Chi.POS] + np.einsum("nij,nj->ni", r, np.stack([tip_body[0], 0 * tip_body[0], tip_body[1]], -1))
                   - tip).max() < 1e-14
     wrench = plant._tip_wrench(rot, [force[:, k] for k in range(3)], tip_body, from_shoulder, from_elbow)
     w = np.stack(wrench, -1)

@@ -29,7 +29,7 @@ from companion.app.report import (
     save_png,
     truncate,
 )
-from companion.types import Reference, StateEstimate
+from companion.types import Chi, Reference, StateEstimate
 
 
 def _png_size(path):
@@ -42,13 +42,13 @@ def _png_size(path):
 def test_rms_of_known_signals_per_dof_in_metres_and_degrees():
     t = np.linspace(0.0, 10.0, 10001)[:-1]  # ten whole periods
     ref = np.zeros((t.size, 8))
-    ref[:, 5] = -math.pi + 0.01
+    ref[:, Chi.YAW] = -math.pi + 0.01
     chi = ref.copy()
-    chi[:, 0] = 0.1 * np.sin(2 * np.pi * t)
-    chi[:, 1] = 0.05
-    chi[:, 3] = math.radians(3.0) * np.sin(2 * np.pi * t)
-    chi[:, 5] = math.pi - 0.01  # 0.02 rad the short way round, not 2π − 0.02
-    chi[:, 6] = math.radians(2.0)
+    chi[:, Chi.X] = 0.1 * np.sin(2 * np.pi * t)
+    chi[:, Chi.Y] = 0.05
+    chi[:, Chi.ROLL] = math.radians(3.0) * np.sin(2 * np.pi * t)
+    chi[:, Chi.YAW] = math.pi - 0.01  # 0.02 rad the short way round, not 2π − 0.02
+    chi[:, Chi.ALPHA1] = math.radians(2.0)
     rms = rms_per_dof(chi, ref)
     assert tuple(rms) == DOF_KEYS
     assert rms["x_m"] == pytest.approx(0.1 / math.sqrt(2), rel=1e-9)
@@ -61,8 +61,8 @@ def test_rms_of_known_signals_per_dof_in_metres_and_degrees():
 
 def test_rms_counts_only_the_tracked_window():
     chi, ref = np.zeros((100, 8)), np.zeros((100, 8))
-    chi[:, 2] = 0.1
-    chi[:10, 2] = 5.0  # take-off, outside the window
+    chi[:, Chi.Z] = 0.1
+    chi[:10, Chi.Z] = 5.0  # take-off, outside the window
     tracked = np.arange(100) >= 10
     assert rms_per_dof(chi, ref, tracked)["z_m"] == pytest.approx(0.1)
     assert rms_per_dof(chi, ref)["z_m"] > 1.0

@@ -5,7 +5,8 @@ import math
 import numpy as np
 
 from companion.config import SafetyConfig
-from companion.core.safety import Failsafe, FailsafeMachine, geofence, pose_check, rates, tilt
+from companion.core.safety import (Failsafe, FailsafeMachine, Fault, FaultKind, Severity, abort, geofence, pose_check,
+                                   rates, stale, tilt)
 
 CFG = SafetyConfig()
 
@@ -26,7 +27,7 @@ def test_one_late_sample_is_not_a_failsafe():
     """A 137 s hover through the real drivers on a loaded host held 11 times for samples a few
     milliseconds past the limit, each late at one tick only."""
     fs = FailsafeMachine(CFG)
-    late = f"joints stale ({CFG.joints_stale_s + 0.008:.3f} s > {CFG.joints_stale_s:.3f} s)"
+    late = stale("joints", CFG.joints_stale_s + 0.008, CFG.joints_stale_s)
     for k in range(1000):
         assert fs.update(k * TICK_S, [late] if k % 50 == 7 else []) is Failsafe.NOMINAL
     assert not fs.history
@@ -60,14 +61,15 @@ def test_severe_faults_skip_hold():
 
 def test_pose_age_thresholds_come_from_config():
     assert pose_check(CFG.pose_stale_s * 0.99, CFG) is None
-    assert pose_check(CFG.pose_stale_s * 1.01, CFG).startswith("pose stale")
-    assert pose_check(CFG.pose_lost_s * 1.01, CFG).startswith("pose lost")
-    assert pose_check(math.nan, CFG).startswith("pose lost")
+    assert pose_check(CFG.pose_stale_s * 1.01, CFG).kind is FaultKind.STALE
+    assert pose_check(CFG.pose_lost_s * 1.01, CFG).kind is FaultKind.POSE_LOST
+    assert pose_check(math.nan, CFG).kind is FaultKind.POSE_LOST
 
 
 def test_geofence_names_the_axis_and_limit():
-    reason = geofence(np.array([0.0, -3.2, 1.0]), CFG)
-    assert reason.startswith("geofence: y = -3.20 m outside [-3, 3]")
+    fault = geofence(np.array([0.0, -3.2, 1.0]), CFG)
+    assert (fault.kind, fault.subject, fault.value, fault.limit) == (FaultKind.GEOFENCE, "y", -3.2, -3.0)
+    assert str(fault) == "geofence: y = -3.20 m outside [-3, 3]"
     assert geofence(np.zeros(3) + [0, 0, 1.0], CFG) is None
 
 
@@ -79,8 +81,20 @@ def test_tilt_combines_roll_and_pitch():
 
 def test_land_then_disarm_is_final():
     fs = FailsafeMachine(CFG)
-    fs.land_now(2.0, "abort: operator")
-    assert fs.state is Failsafe.LAND and fs.reason == "abort: operator"
+    fs.land_now(2.0, abort("operator"))
+    assert fs.state is Failsafe.LAND and fs.cause.kind is FaultKind.ABORT and fs.reason == "abort: operator"
     fs.landed(5.0)
     assert fs.update(6.0, [pose_check(1.0, CFG)]) is Failsafe.DISARMED
     assert [s for _, s, _ in fs.history] == [Failsafe.LAND, Failsafe.DISARMED]
+
+
+def test_the_reaction_follows_the_kind_never_the_text():
+    """A hold-class fault whose text reads like a severe one still holds first, and the other way round."""
+    looks_severe = Fault(FaultKind.STALE, "geofence", 0.5, 0.25)
+    assert str(looks_severe).startswith("geofence") and looks_severe.severity is Severity.HOLD
+    fs = FailsafeMachine(CFG)
+    assert fs.update(0.0, [looks_severe]) is Failsafe.NOMINAL
+    assert fs.update(TICK_S, [looks_severe]) is Failsafe.HOLD
+    plain = Fault(FaultKind.POSITION_ERROR, "position", 2.0, 1.0)
+    assert FailsafeMachine(CFG).update(0.0, [plain]) is Failsafe.LAND
+    assert {kind.severity for kind in FaultKind} == {Severity.HOLD, Severity.LAND}

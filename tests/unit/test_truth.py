@@ -44,7 +44,7 @@ def test_randomized_truth_differs_from_the_controllers_model():
     # what the controllers and the autopilot stand-in are built from is the nominal file, untouched
     assert world.cfg is CFG
     controller = make_controller("asmc", world.cfg)
-    assert controller.cfg.body == CFG.body != world.plant.cfg.body
+    assert controller.model.params == nominal != plant_params
 
 
 def test_draws_stay_within_the_tolerances_and_depend_on_the_seed_only():

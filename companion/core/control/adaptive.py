@@ -154,8 +154,9 @@ import abc
 
 import numpy as np
 
-from companion.config import AdaptiveGains, VehicleConfig
+from companion.config import AdaptiveGains, RotorConfig
 from companion.frames import GRAVITY_M_S2, body_z_axis_from_euler, euler_torque_to_body_torque
+from companion.model import ModelParams, UamModel
 from companion.core.control.timing import StepTimer
 from companion.core.control.allocation import ActuatorLimits, ControlOutput, attitude_from_force, broadcast_copy, limit_tilt, rotor_geometry
 
@@ -169,17 +170,14 @@ _SCALE_POSE_ALPHA_RAD = (0.0, np.pi / 2)
 BASE_ATTITUDE_DOFS = slice(3, 6)  # φ, θ, ψ: the rows the rotors' torques act on
 
 
-def gain_scale(cfg: VehicleConfig) -> np.ndarray:
+def gain_scale(gains: AdaptiveGains, nominal: UamModel) -> np.ndarray:
     """D of departure 3, per DOF: the diagonal of the nominal M̂ (no payload) at hover with the arm
     at (0°, 90°) on x, y, z and the joints; 1 on φ, θ, ψ unless ``attitude_gain_units`` is
     ``"inertia"``; ones everywhere for ``gain_units = "physical"`` (the printed law)."""
-    gains = cfg.control.adaptive
     if gains.gain_units == "physical":
         return np.ones(8)
-    from companion.model import ModelParams, UamModel
-
     chi = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, *_SCALE_POSE_ALPHA_RAD])
-    scale = np.diagonal(UamModel(ModelParams.from_vehicle(cfg, with_payload=False)).mass_matrix(chi)).copy()
+    scale = np.diagonal(nominal.mass_matrix(chi)).copy()
     if gains.attitude_gain_units == "physical":
         scale[BASE_ATTITUDE_DOFS] = 1.0
     return scale
@@ -243,12 +241,12 @@ class AttitudeLoad:
     advances over the elapsed interval with the previous step's s held, and holds while that step
     saturated (the anti-windup rule)."""
 
-    def __init__(self, cfg: VehicleConfig, batch_shape: tuple[int, ...], feedforward: bool, integrator: bool):
-        from companion.model import ModelParams, UamModel
+    def __init__(self, nominal: UamModel, rotors: RotorConfig, batch_shape: tuple[int, ...], feedforward: bool,
+                 integrator: bool):
         from companion.core.control.pid import MC_RATE_I, MC_RATE_INT_LIM  # pid.py builds on this module: imported when used
 
-        self._model = UamModel(ModelParams.from_vehicle(cfg, with_payload=False)) if feedforward else None
-        full_scale_nm = rotor_geometry(cfg.rotors).torque_full_scale_nm
+        self._model = nominal if feedforward else None
+        full_scale_nm = rotor_geometry(rotors).torque_full_scale_nm
         self._gain = MC_RATE_I * full_scale_nm if integrator else np.zeros(3)
         self._limit_nm = MC_RATE_INT_LIM * full_scale_nm
         self._shape = tuple(batch_shape) + (3,)
@@ -275,32 +273,37 @@ class SlidingLawController(abc.ABC):
     A subclass provides ``_law(dt_s, e, de, s, chi, dchi, ref, dref, ddref)`` returning the
     generalised force τ (..., 8) (zero on DOFs the law does not run on) and its diagnostics,
     and ``_reset_adaptation()``; ``has_gravity_model`` says whether τ already holds the weight.
+
+    Built from its parts, not the vehicle file: the ``nominal`` model parameters (the vehicle as
+    built, no payload), the paper's ``gains`` (Φ, Λ, δ and the departures, which the ASMC shares),
+    the actuator ``limits`` (which also say the output mode), the m̂ of the weight feed-forward and
+    the cut-off of the attitude-reference filter (``ControlConfig``).
     """
 
     name = ""
     has_gravity_model = False
 
-    def __init__(self, cfg: VehicleConfig, batch_shape: tuple[int, ...] = ()):
-        ctl = cfg.control
-        self.cfg = cfg
+    def __init__(self, nominal: ModelParams, gains: AdaptiveGains, limits: ActuatorLimits, *, nominal_mass_kg: float,
+                 attitude_ref_filter_hz: float, batch_shape: tuple[int, ...] = ()):
+        self.model = UamModel(nominal)
         self.batch_shape = tuple(batch_shape)
-        self.torque_mode = ctl.output_mode == "torque"
+        self.torque_mode = limits.torque_mode
         self.dofs = TORQUE_DOFS if self.torque_mode else ATTITUDE_MODE_DOFS
         self.active = np.zeros(8)  # 1 on the DOFs the law runs on: masks instead of gathers in the loop
         self.active[self.dofs] = 1.0
-        self._phi = np.array(ctl.adaptive.phi)
-        self._lam = np.array(ctl.adaptive.lam)
-        self._scale = gain_scale(cfg)
-        beyond_printed = self.torque_mode and ctl.adaptive.gain_units != "physical"
-        moment_feedforward = beyond_printed and not self.has_gravity_model and ctl.adaptive.moment_feedforward
-        integrator = beyond_printed and ctl.adaptive.attitude_integrator
-        self._attitude_load = (AttitudeLoad(cfg, self.batch_shape, moment_feedforward, integrator)
+        self._phi = np.array(gains.phi)
+        self._lam = np.array(gains.lam)
+        self._scale = gain_scale(gains, self.model)
+        beyond_printed = self.torque_mode and gains.gain_units != "physical"
+        moment_feedforward = beyond_printed and not self.has_gravity_model and gains.moment_feedforward
+        integrator = beyond_printed and gains.attitude_integrator
+        self._attitude_load = (AttitudeLoad(self.model, limits.rotors, self.batch_shape, moment_feedforward, integrator)
                                if moment_feedforward or integrator else None)
-        self._map_attitude = ctl.adaptive.attitude_from_force
-        feedforward = ctl.adaptive.weight_feedforward and not self.has_gravity_model
-        self._weight_n = np.array([0.0, 0.0, ctl.nominal_mass_kg * GRAVITY_M_S2 if feedforward else 0.0])
-        self._limits = ActuatorLimits.from_vehicle(cfg)
-        self._ref_filter = AttitudeReferenceFilter(ctl.attitude_ref_filter_hz, self.batch_shape)
+        self._map_attitude = gains.attitude_from_force
+        feedforward = gains.weight_feedforward and not self.has_gravity_model
+        self._weight_n = np.array([0.0, 0.0, nominal_mass_kg * GRAVITY_M_S2 if feedforward else 0.0])
+        self._limits = limits
+        self._ref_filter = AttitudeReferenceFilter(attitude_ref_filter_hz, self.batch_shape)
         self._timer = StepTimer()
         self.reset()
 
@@ -407,10 +410,12 @@ class AdaptiveController(SlidingLawController):
 
     name = "adaptive"
 
-    def __init__(self, cfg: VehicleConfig, batch_shape: tuple[int, ...] = ()):
-        self.adaptation = PaperAdaptation(cfg.control.adaptive, batch_shape)
-        self._delta = cfg.control.adaptive.delta
-        super().__init__(cfg, batch_shape)
+    def __init__(self, nominal: ModelParams, gains: AdaptiveGains, limits: ActuatorLimits, *, nominal_mass_kg: float,
+                 attitude_ref_filter_hz: float, batch_shape: tuple[int, ...] = ()):
+        self.adaptation = PaperAdaptation(gains, batch_shape)
+        self._delta = gains.delta
+        super().__init__(nominal, gains, limits, nominal_mass_kg=nominal_mass_kg,
+                         attitude_ref_filter_hz=attitude_ref_filter_hz, batch_shape=batch_shape)
 
     @property
     def k_hat(self) -> np.ndarray:

@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.config import RotorConfig, VehicleConfig
+from companion.config import ControlConfig, JointsConfig, RotorConfig, VehicleConfig
 from companion.frames import GRAVITY_M_S2, euler_zyx_to_quat, stack_components
 from companion.types import ActuatorSetpoint, AttitudeSetpoint, JointCommand, JointMode
 
@@ -215,7 +215,8 @@ def attitude_from_force(force_world_n: np.ndarray, yaw_rad: np.ndarray) -> np.nd
 
 @dataclass(frozen=True)
 class ActuatorLimits:
-    """What the actuators can take, in the units of :class:`ControlOutput` (built once per config)."""
+    """What the actuators take — body torques (torque mode) or an attitude and a thrust — and how
+    much of it, in the units of :class:`ControlOutput` (built once per config)."""
 
     rotors: RotorConfig
     torque_mode: bool
@@ -224,11 +225,11 @@ class ActuatorLimits:
     max_tilt_rad: float
 
     @classmethod
-    def from_vehicle(cls, cfg: VehicleConfig) -> "ActuatorLimits":
-        ctl, joints = cfg.control, cfg.joints
+    def from_config(cls, control: ControlConfig, rotors: RotorConfig, joints: JointsConfig) -> "ActuatorLimits":
+        """From the output mode, thrust calibration and tilt limit of ``control`` (not its gains)."""
         joint_max = joints.torque_constant_nm_per_a * joints.current_limit_a if joints.mode == "current" else np.inf
-        return cls(cfg.rotors, ctl.output_mode == "torque",
-                   ctl.hover_thrust_norm / (ctl.nominal_mass_kg * GRAVITY_M_S2), joint_max, ctl.max_tilt_rad)
+        return cls(rotors, control.output_mode == "torque",
+                   control.hover_thrust_norm / (control.nominal_mass_kg * GRAVITY_M_S2), joint_max, control.max_tilt_rad)
 
     def saturated(self, thrust_n: np.ndarray, torque_body_flu_nm: np.ndarray,
                   joint_torque_nm: np.ndarray) -> np.ndarray:

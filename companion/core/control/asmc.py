@@ -53,9 +53,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from companion.config import VehicleConfig
-from companion.model import ModelParams, UamModel
+from companion.config import AdaptiveGains, AsmcGains
+from companion.model import ModelParams
 from companion.core.control.adaptive import LeakyGain, PaperAdaptation, SlidingLawController
+from companion.core.control.allocation import ActuatorLimits
 
 
 def _matvec(m: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -63,21 +64,22 @@ def _matvec(m: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 class AsmcController(SlidingLawController):
-    """The reconstructed ASMC (module docstring), Variant A or B per ``AsmcGains.variant``."""
+    """The reconstructed ASMC (module docstring), Variant A or B per ``AsmcGains.variant``; ``gains``
+    are the paper's law's, which it shares by the tuning rule, ``asmc`` its own."""
 
     name = "asmc"
 
-    def __init__(self, cfg: VehicleConfig, batch_shape: tuple[int, ...] = ()):
-        gains = cfg.control.asmc
-        self.variant = gains.variant
-        self.has_gravity_model = gains.variant == "model"
-        self.model = UamModel(ModelParams.from_vehicle(cfg, with_payload=False))
-        self._inv_epsilon = 1.0 / gains.epsilon
-        self._gamma = np.array(gains.gamma)
-        self._integrator = LeakyGain(np.array(gains.sigma), cfg.control.adaptive.k_hat_max)
-        self._k_initial = np.array(gains.k_hat0)
-        self.adaptation = PaperAdaptation(cfg.control.adaptive, batch_shape)
-        super().__init__(cfg, batch_shape)
+    def __init__(self, nominal: ModelParams, gains: AdaptiveGains, asmc: AsmcGains, limits: ActuatorLimits, *,
+                 nominal_mass_kg: float, attitude_ref_filter_hz: float, batch_shape: tuple[int, ...] = ()):
+        self.variant = asmc.variant
+        self.has_gravity_model = asmc.variant == "model"
+        self._inv_epsilon = 1.0 / asmc.epsilon
+        self._gamma = np.array(asmc.gamma)
+        self._integrator = LeakyGain(np.array(asmc.sigma), gains.k_hat_max)
+        self._k_initial = np.array(asmc.k_hat0)
+        self.adaptation = PaperAdaptation(gains, batch_shape)
+        super().__init__(nominal, gains, limits, nominal_mass_kg=nominal_mass_kg,
+                         attitude_ref_filter_hz=attitude_ref_filter_hz, batch_shape=batch_shape)
 
     def _reset_adaptation(self) -> None:
         self.k_hat = np.broadcast_to(self._k_initial, self.batch_shape + (8,)).copy()

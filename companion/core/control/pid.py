@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from companion.config import PidGains, VehicleConfig
+from companion.config import PidGains
 from companion.frames import (GRAVITY_M_S2, body_torque_to_euler_torque, body_z_axis_from_euler, euler_rate_matrix,
                       euler_zyx_to_quat, quat_conjugate, quat_multiply)
 from companion.core.control.timing import StepTimer
@@ -133,21 +133,21 @@ class PidController:
     """The cascade of the module docstring behind the common ``Controller`` interface.
 
     Gains: PX4's defaults (``PidGains``, the constants above) and ``PidGains.joint_p/joint_d``;
-    by the tuning rule of adaptive.py, nothing here is re-tuned after a comparison.
+    by the tuning rule of adaptive.py, nothing here is re-tuned after a comparison. The actuator
+    ``limits`` also say the output mode; ``nominal_mass_kg`` turns the acceleration into a force.
     """
 
     name = "pid"
 
-    def __init__(self, cfg: VehicleConfig, batch_shape: tuple[int, ...] = ()):
-        ctl = cfg.control
-        self.cfg = cfg
+    def __init__(self, gains: PidGains, limits: ActuatorLimits, *, nominal_mass_kg: float,
+                 batch_shape: tuple[int, ...] = ()):
         self.batch_shape = tuple(batch_shape)
-        self.torque_mode = ctl.output_mode == "torque"
-        self._mass_kg = ctl.nominal_mass_kg
-        self._joint_p, self._joint_d = ctl.pid.joint_p, ctl.pid.joint_d
-        self._limits = ActuatorLimits.from_vehicle(cfg)
-        self._torque_full_scale = rotor_geometry(cfg.rotors).torque_full_scale_nm
-        self.cascade = PositionCascade(ctl.pid, batch_shape)
+        self.torque_mode = limits.torque_mode
+        self._mass_kg = nominal_mass_kg
+        self._joint_p, self._joint_d = gains.joint_p, gains.joint_d
+        self._limits = limits
+        self._torque_full_scale = rotor_geometry(limits.rotors).torque_full_scale_nm
+        self.cascade = PositionCascade(gains, batch_shape)
         self.rates = RatePid(batch_shape)
         self._timer = StepTimer()
         self.reset()

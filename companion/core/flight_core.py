@@ -1,0 +1,593 @@
+"""The flight core: one pure, synchronous step from the ports' newest samples to every command.
+
+``FlightCore.step(t_s, inputs) -> outputs`` owns what the companion decides in flight: the state
+estimator and its mocap gate, the typed faults and the failsafe machine, the mission sequencer,
+the control law and its allocation, the hover-thrust estimate (departure 4), the companion's own
+landing (touchdown, spool-down, hand-over to the autopilot) and the gripper's release routine.
+It takes the latest sample of each port with its timestamp (:class:`CoreInputs`) and returns the
+setpoint, the joint command, the spool command, the pose to forward to the autopilot, the
+requests to the autopilot (land, disarm), the events and the log row (:class:`CoreOutputs`).
+No asyncio, no clock, no I/O: the runtime's ``FlightSession`` reads the ports, steps the core
+at the loop's deadlines and writes what it returns.
+
+Before the flight the session calls :meth:`FlightCore.observe` (estimate and forward mocap
+only), then :meth:`FlightCore.begin` (a mission from the estimated start) or
+:meth:`FlightCore.take_over` (a vehicle found armed in the air: the autopilot lands it).
+
+**Many flights at once.** ``FlightCore(..., batch_size=N)`` steps N independent flights: ``step``
+takes N inputs and returns N outputs, and the control law (the part whose cost grows with the
+model) runs once over the leading batch dimension. The discrete parts — the estimator's gate,
+the failsafe machine, the sequencer, landing and release — keep one small state per flight. A
+flight gives the same outputs alone and inside a batch (``tests/unit/test_flight_core.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from companion import frames
+from companion.config import VehicleConfig
+from companion.core import safety
+from companion.core.control import make_controller
+from companion.core.control.allocation import (ControlOutput, to_actuator_setpoint, to_attitude_setpoint,
+                                               to_joint_command)
+from companion.core.control.hover_thrust import HoverThrustEstimator
+from companion.core.estimation import PoseVerdict, StateEstimator
+from companion.core.release import OpeningRoutine
+from companion.core.safety import Failsafe, FailsafeMachine, Fault, FaultKind
+from companion.types import (Chi, DeviceFault, Event, FlightMode, JointCommand, JointState,
+                             N_DOF, OutputMode, PoseSample, Reference, Setpoint, SpoolState, StateEstimate,
+                             VehicleTelemetry)
+from companion.errors import InputRejected
+from missions import Mission, MissionSequencer
+
+MOCAP_FORWARD_HZ = 50.0  # ODOMETRY to PX4 at 30–50 Hz [SRC: reference/mavlink-px4.md]
+MOCAP_FORWARD_SLACK_S = 0.001  # a tick up to 1 ms early still forwards (loop jitter; the link allows as much)
+
+
+@dataclass(frozen=True)
+class LandingTuning:
+    """The companion's own landing [ASM: chosen on the simulator, to be checked on the rig]."""
+
+    touchdown_height_m: float = 0.03  # above the resting height
+    touchdown_speed_m_s: float = 0.1
+    touchdown_hold_s: float = 0.5
+    below_rest_m: float = 0.05  # the landing reference ends this far under the resting height, to press down
+    spool_down_height_m: float = 0.06  # landing this close to the resting height: ramp the thrust down
+    spool_down_s: float = 1.0  # from full to no thrust, like PX4's land detector sequence
+    timeout_s: float = 30.0  # a companion landing not finished by then is handed to the autopilot
+
+
+class AutopilotRequest(enum.Enum):
+    """What the core asks of the autopilot. The session sends LAND before the tick's setpoint
+    and DISARM after every other command."""
+
+    LAND = "land"
+    DISARM = "disarm"
+
+
+@dataclass(frozen=True, slots=True)
+class CoreInputs:
+    """One flight's newest sample from each port, each stamped with its own time, and what the
+    session learnt since the last step (commands a device refused, the operator's abort)."""
+
+    pose: PoseSample | None = None
+    telemetry: VehicleTelemetry | None = None
+    joints: JointState | None = None
+    spool: SpoolState | None = None
+    arm_fault: DeviceFault | None = None
+    spool_fault: DeviceFault | None = None
+    refused: tuple[Fault, ...] = ()
+    land_request: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class TickRow:
+    """What the log records of one tick (the session adds the simulator's truth, where there is one)."""
+
+    t_s: float
+    estimate: StateEstimate
+    reference: Reference
+    chi_ref: np.ndarray  # the reference with the controller's φd, θd in the roll/pitch slots
+    control: ControlOutput | None
+    setpoint: Setpoint | None
+    joint_command: JointCommand | None
+    spool: SpoolState | None
+    step_index: int | None
+    tracked: bool
+    extra: dict
+
+
+@dataclass(frozen=True, slots=True)
+class CoreOutputs:
+    setpoint: Setpoint | None = None
+    joint_command: JointCommand | None = None
+    spool_duty: float | None = None  # None: leave the spool motor as it is
+    spool_stop: bool = False
+    mocap_forward: PoseSample | None = None
+    requests: tuple[AutopilotRequest, ...] = ()
+    events: tuple[Event, ...] = ()
+    row: TickRow | None = None
+    running: bool = True
+
+
+class MocapRelay:
+    """Which accepted frame goes to the autopilot now: each once, at most MOCAP_FORWARD_HZ, never
+    a raw or rejected frame, never a repeat."""
+
+    def __init__(self) -> None:
+        self._sent: PoseSample | None = None
+        self._sent_t_s = -math.inf
+
+    def due(self, t_s: float, accepted: PoseSample | None) -> PoseSample | None:
+        if accepted is None or accepted is self._sent \
+                or t_s - self._sent_t_s < 1.0 / MOCAP_FORWARD_HZ - MOCAP_FORWARD_SLACK_S:
+            return None
+        self._sent, self._sent_t_s = accepted, t_s
+        return accepted
+
+
+def hold_here(t_s: float, chi_now: np.ndarray, chi_ref: np.ndarray, step: str) -> Reference:
+    """Hold the present position with the reference's heading and arm pose."""
+    chi = np.asarray(chi_ref, dtype=float).copy()
+    chi[Chi.POS] = chi_now[Chi.POS]
+    chi[Chi.ROLL_PITCH] = 0.0
+    return Reference(t_s=t_s, chi=chi, dchi=np.zeros(N_DOF), ddchi=np.zeros(N_DOF), step=step)
+
+
+def lane_of(out: ControlOutput, i: int) -> ControlOutput:
+    """Flight ``i`` of a batched control output."""
+    return dataclasses.replace(
+        out, force_world_n=out.force_world_n[i], thrust_n=out.thrust_n[i], rpy_des_rad=out.rpy_des_rad[i],
+        rpy_rate_des_rad_s=out.rpy_rate_des_rad_s[i], torque_body_flu_nm=out.torque_body_flu_nm[i],
+        joint_torque_nm=out.joint_torque_nm[i], tau=out.tau[i],
+        diagnostics={k: np.asarray(v)[i] if np.ndim(v) else v for k, v in out.diagnostics.items()})
+
+
+class _Flight:
+    """The discrete state of one flight: everything but the control law's."""
+
+    def __init__(self, cfg: VehicleConfig, landing: LandingTuning):
+        self.cfg, self.landing_tuning = cfg, landing
+        self.estimator = StateEstimator(tuning=cfg.estimator, safety=cfg.safety)
+        self.hover_thrust = HoverThrustEstimator(cfg.control.hover_thrust_norm) \
+            if cfg.control.hover_thrust_estimator else None
+        self.failsafe = FailsafeMachine(cfg.safety)
+        self.relay = MocapRelay()
+        self.sequencer: MissionSequencer | None = None
+        self.estimate: StateEstimate | None = None
+        self.reference: Reference | None = None  # this step's
+        self.dt_s = 0.0  # since the previous step
+        self.first_estimate_t_s = math.nan
+        self.rest_z_m = math.nan
+        self.last_t_s = math.nan
+        self.paused_s = 0.0
+        self.still_ref: Reference | None = None
+        self.land_from: tuple[np.ndarray, float, float] | None = None  # (xy, z0, t0)
+        self.autopilot_landing = False
+        self.release: OpeningRoutine | None = None
+        self.touchdown_since_s = math.nan
+        self.spool_down_since_s = math.nan
+        self.landing_since_s = math.nan
+        self.refusing = False
+        self.thrust_z_norm = 0.0  # the vertical part of the collective the rotors deliver (departure 4)
+        self.hover_thrust_imu_t_s = -math.inf  # the IMU sample departure 4 fused last
+        self.track_counts = (0, 0)  # (tracks lost, re-acquired) already reported
+        self.outcome = "completed"
+        self.grasp: dict = {"triggered": False, "t_s": None, "offset_mm": None, "held": False, "released_t_s": None}
+        self.running = True
+        self.events: list[Event] = []  # this step's
+
+    # --- before the flight ------------------------------------------------------------------
+
+    def observe(self, t_s: float, inputs: CoreInputs) -> PoseSample | None:
+        tel = inputs.telemetry
+        est = self.estimator.update(t_s, inputs.pose, tel.imu if tel is not None else None, inputs.joints)
+        self.estimate = est or self.estimate
+        if est is not None and math.isnan(self.first_estimate_t_s):
+            self.first_estimate_t_s = est.t_s
+        return self.relay.due(t_s, self.estimator.accepted_pose)
+
+    def state_problems(self) -> list[str]:
+        est, cfg = self.estimate, self.cfg.safety
+        problems = []
+        fault = safety.geofence(est.chi[Chi.POS], cfg)
+        if fault:
+            problems.append(f"start position outside the geofence ({fault})")
+        fault = safety.tilt(est.chi[Chi.ROLL], est.chi[Chi.PITCH], cfg)
+        if fault:
+            problems.append(f"vehicle not level on the ground ({fault})")
+        return problems
+
+    # --- the step ---------------------------------------------------------------------------
+
+    def event(self, t_s: float, kind: str, detail: dict) -> None:
+        self.events.append(Event(t_s, kind, detail))
+
+    def note_outcome(self, why: str) -> None:
+        if self.outcome == "completed":
+            self.outcome = why
+
+    def current_reference(self) -> Reference:
+        if self.sequencer is not None:
+            return self.sequencer.current_reference()
+        if self.still_ref is None:
+            self.still_ref = hold_here(self.estimate.t_s, self.estimate.chi, self.estimate.chi, "takeover")
+        return self.still_ref
+
+    def landing(self) -> bool:
+        # the sequencer's land step stays "landing" after it reports mission_complete: until disarmed
+        return self.failsafe.state is Failsafe.LAND or \
+            (self.sequencer is not None and self.sequencer.tracked_window_s[1] is not None)
+
+    def sense(self, t_s: float, inputs: CoreInputs) -> tuple[Reference | None, list[AutopilotRequest], PoseSample | None]:
+        """Everything before the control law: (the reference, or None when the law is not
+        flown this step; requests; the pose to forward)."""
+        dt = 0.0 if math.isnan(self.last_t_s) else t_s - self.last_t_s
+        self.last_t_s, self.dt_s = t_s, dt
+        tel = inputs.telemetry
+        est = self.estimator.update(t_s, inputs.pose, tel.imu if tel is not None else None, inputs.joints)
+        est = self.estimate = est or self.estimate
+        forward = self.relay.due(t_s, self.estimator.accepted_pose)
+        self._note_mocap_track(t_s)
+        requests: list[AutopilotRequest] = []
+        if tel is not None and not tel.armed:
+            self.note_outcome("disarmed by the autopilot")
+            self.event(t_s, "disarmed", {"by": "autopilot"})
+            self.running = False
+            return None, requests, forward
+
+        faults = self._faults(t_s, est, inputs)
+        previous = self.failsafe.state
+        if inputs.land_request:
+            self.failsafe.land_now(t_s, safety.abort(inputs.land_request))
+        state = self.failsafe.update(t_s, faults)
+        if state is not previous:
+            self.event(t_s, "failsafe", {"state": state.value, "reason": self.failsafe.reason})
+            if state is Failsafe.LAND:
+                self.note_outcome(f"failsafe land: {self.failsafe.reason}")
+
+        band_closed = inputs.spool.band_closed if inputs.spool is not None else None
+        if state is Failsafe.NOMINAL and self.sequencer is not None:
+            ref, actions = self.sequencer.update(t_s - self.paused_s, est.chi, band_closed)
+            self.still_ref = None
+            for action in actions:
+                self._on_action(t_s, action)
+        elif state is Failsafe.HOLD:
+            self.paused_s += dt
+            if self.still_ref is None:
+                self.still_ref = hold_here(t_s, est.chi, self.current_reference().chi, "failsafe hold")
+            ref = self.still_ref
+        else:
+            ref = self._landing_reference(t_s, est, faults, requests)
+        self.reference = ref
+        return ref, requests, forward
+
+    def finish(self, t_s: float, inputs: CoreInputs, out: ControlOutput | None, setpoint: Setpoint | None,
+               requests: list[AutopilotRequest]) -> tuple[Setpoint | None, JointCommand | None, float | None, bool]:
+        """Everything after the control law: (setpoint, joint command, spool duty, spool stop)."""
+        est, ref = self.estimate, self.reference
+        if out is None:
+            return None, None, None, False
+        if self.landing():
+            setpoint = self._landing_setpoint(t_s, est, setpoint, requests)
+        self._note_thrust_sent(self.dt_s, setpoint, est)
+        joint_command = to_joint_command(out, ref.chi, self.cfg)
+        duty, stop = self._drive_release(t_s, inputs.spool)
+        if self.landing() and self._touched_down(t_s, est):
+            requests.append(AutopilotRequest.DISARM)
+            self.failsafe.landed(t_s)
+            self.event(t_s, "disarmed", {"by": "companion"})
+            if self.sequencer is not None and not self.sequencer.finished:
+                self.note_outcome("landed before the mission ended")
+            self.running = False
+        return setpoint, joint_command, duty, stop
+
+    def hover_thrust_norm(self, inputs: CoreInputs) -> float | None:
+        """Departure 4's estimate (None when it is off): each new IMU sample's vertical specific
+        force against the collective the rotors deliver by now, in the air only."""
+        if self.hover_thrust is None:
+            return None
+        tel = inputs.telemetry
+        imu = tel.imu if tel is not None else None
+        if imu is not None and imu.t_s > self.hover_thrust_imu_t_s:
+            self.hover_thrust_imu_t_s = imu.t_s
+            up = frames.euler_zyx_to_rotmat(self.estimate.chi[Chi.RPY])[2] @ imu.accel_flu_m_s2
+            self.hover_thrust.update(self.dt_s, self.thrust_z_norm, up, tel.in_air)
+        return float(self.hover_thrust.hover_thrust_norm)
+
+    def row(self, t_s: float, inputs: CoreInputs, out, setpoint, joint_command) -> TickRow:
+        ref = self.reference
+        chi_ref = ref.chi.copy()
+        if out is not None:
+            chi_ref[Chi.ROLL_PITCH] = np.asarray(out.rpy_des_rad)[:2]
+        tracked = self.sequencer is not None and self.sequencer.is_tracked(t_s - self.paused_s) \
+            and self.failsafe.state is Failsafe.NOMINAL
+        extra = {"failsafe": {"state": self.failsafe.state.value, "reason": self.failsafe.reason},
+                 "mocap_gate": self.estimator.stats.as_dict()}
+        if self.hover_thrust is not None:
+            extra["hover_thrust"] = {"hover_thrust_norm": float(self.hover_thrust.hover_thrust_norm),
+                                     "std": math.sqrt(float(self.hover_thrust.variance)),
+                                     "rejected": int(self.hover_thrust.rejected)}
+        return TickRow(t_s=t_s, estimate=self.estimate, reference=ref, chi_ref=chi_ref, control=out,
+                       setpoint=setpoint, joint_command=joint_command, spool=inputs.spool,
+                       step_index=self.sequencer.step_index if self.sequencer is not None else None,
+                       tracked=tracked, extra=extra)
+
+    # --- parts ------------------------------------------------------------------------------
+
+    def _note_mocap_track(self, t_s: float) -> None:
+        stats = self.estimator.stats
+        counts = (stats.tracks_lost, stats.verdicts[PoseVerdict.REACQUIRED])
+        for kind, before, now in zip(("mocap track lost", "mocap track reacquired"), self.track_counts, counts):
+            if now > before:
+                self.event(t_s, kind, {"rejected": stats.rejected})
+        self.track_counts = counts
+
+    def _faults(self, t_s: float, est: StateEstimate, inputs: CoreInputs) -> list[Fault]:
+        cfg = self.cfg.safety
+        tel, joints = inputs.telemetry, inputs.joints
+        imu = tel.imu if tel is not None else None
+        if inputs.refused and not self.refusing:  # logged when refusals begin, not every tick
+            first = inputs.refused[0]
+            self.event(t_s, "command refused", {"what": first.subject, "why": first.detail})
+        self.refusing = bool(inputs.refused)
+        checks = (
+            safety.device_fault(inputs.arm_fault),  # first: a lost bus is why its samples then go stale
+            safety.device_fault(inputs.spool_fault),
+            *inputs.refused,
+            safety.pose_check(est.pose_age_s, cfg),
+            safety.stale("imu", t_s - imu.t_s if imu is not None else math.inf, cfg.imu_stale_s),
+            safety.stale("joints", t_s - joints.t_s if joints is not None else math.inf, cfg.joints_stale_s),
+            safety.finite("state estimate", np.concatenate([est.chi, est.dchi])),
+            safety.geofence(est.chi[Chi.POS], cfg),
+            safety.tilt(est.chi[Chi.ROLL], est.chi[Chi.PITCH], cfg),
+            safety.rates(est.dchi[Chi.RPY], cfg),
+            safety.tracking(float(np.linalg.norm(est.chi[Chi.POS] - self.current_reference().chi[Chi.POS])), cfg),
+        )
+        return [fault for fault in checks if fault]
+
+    def _landing_reference(self, t_s: float, est: StateEstimate, faults: list[Fault],
+                           requests: list[AutopilotRequest]) -> Reference:
+        if any(f.kind is FaultKind.POSE_LOST for f in faults) and not self.autopilot_landing:
+            # without a pose the companion cannot close the loop: the autopilot lands on its own estimate
+            self.autopilot_landing = True
+            self.event(t_s, "autopilot land", {"why": "pose lost"})
+            requests.append(AutopilotRequest.LAND)
+        base = self.current_reference()
+        if self.land_from is None:
+            self.land_from = (est.chi[Chi.XY].copy(), float(est.chi[Chi.Z]), t_s)
+        xy, z0, t0 = self.land_from
+        speed = self.cfg.safety.land_speed_m_s
+        target = self.rest_z_m - self.landing_tuning.below_rest_m
+        z = max(z0 - speed * (t_s - t0), target)
+        chi = base.chi.copy()
+        chi[Chi.POS] = (xy[0], xy[1], z)
+        chi[Chi.ROLL_PITCH] = 0.0
+        dchi = np.zeros(N_DOF)
+        dchi[Chi.Z] = -speed if z > target else 0.0
+        return Reference(t_s=t_s, chi=chi, dchi=dchi, ddchi=np.zeros(N_DOF), step="failsafe land")
+
+    def _landing_setpoint(self, t_s: float, est: StateEstimate, setpoint: Setpoint,
+                          requests: list[AutopilotRequest]) -> Setpoint:
+        """Near the floor the thrust ramps down so the vehicle settles on its feet (the law would
+        otherwise hover it weightless at the resting height); a landing that takes too long is
+        handed to the autopilot."""
+        tuning = self.landing_tuning
+        if math.isnan(self.landing_since_s):
+            self.landing_since_s = t_s
+        if t_s - self.landing_since_s > tuning.timeout_s and not self.autopilot_landing:
+            self.autopilot_landing = True
+            self.event(t_s, "autopilot land", {"why": f"landing not finished in {tuning.timeout_s:g} s"})
+            requests.insert(0, AutopilotRequest.LAND)
+        if est.chi[Chi.Z] > self.rest_z_m + tuning.spool_down_height_m and math.isnan(self.spool_down_since_s):
+            return setpoint
+        if math.isnan(self.spool_down_since_s):
+            self.spool_down_since_s = t_s
+            self.event(t_s, "spool down", {})
+        factor = max(0.0, 1.0 - (t_s - self.spool_down_since_s) / tuning.spool_down_s)
+        return dataclasses.replace(setpoint, thrust_norm=float(setpoint.thrust_norm) * factor)
+
+    def _touched_down(self, t_s: float, est: StateEstimate) -> bool:
+        tuning = self.landing_tuning
+        low = est.chi[Chi.Z] <= self.rest_z_m + tuning.touchdown_height_m \
+            and abs(est.dchi[Chi.Z]) < tuning.touchdown_speed_m_s
+        if not low:
+            self.touchdown_since_s = math.nan
+            return False
+        if math.isnan(self.touchdown_since_s):
+            self.touchdown_since_s = t_s
+        return t_s - self.touchdown_since_s >= tuning.touchdown_hold_s
+
+    def _note_thrust_sent(self, dt: float, setpoint: Setpoint, est: StateEstimate) -> None:
+        """The vertical collective the rotors deliver: what was sent (after any landing override),
+        through the nominal rotor lag (the rotors take ``time_constant_s`` to follow)."""
+        sent_z = float(setpoint.thrust_norm) * float(frames.body_z_axis_from_euler(est.chi[Chi.RPY])[2])
+        tc = self.cfg.rotors.time_constant_s
+        follow = 1.0 - math.exp(-dt / tc) if tc > 0.0 else 1.0
+        self.thrust_z_norm += follow * (sent_z - self.thrust_z_norm)
+
+    def _on_action(self, t_s: float, action: str) -> None:
+        self.event(t_s, action, {})
+        if action == "release_start":
+            self.release = OpeningRoutine(self.cfg.gripper)
+        elif action == "grasp_timeout_abort":
+            self.note_outcome("aborted: no grasp within the timeout")
+        elif action == "grasped":
+            self.grasp.update(triggered=True, t_s=t_s, held=True)
+
+    def _drive_release(self, t_s: float, spool: SpoolState | None) -> tuple[float | None, bool]:
+        if self.release is None:
+            return None, False
+        duty = self.release.step(t_s, spool)
+        if not self.release.done:
+            return duty, False
+        outcome = self.release.outcome
+        self.event(t_s, "release_done", {"outcome": outcome.value if outcome is not None else None})
+        self.grasp["released_t_s"] = t_s
+        self.sequencer.release_done()
+        self.release = None
+        return None, True
+
+
+class FlightCore:
+    """The companion's decisions for one flight (``batch_size=None``) or for N at once."""
+
+    def __init__(self, cfg: VehicleConfig, mission: Mission | None, controller: str = "adaptive", *,
+                 batch_size: int | None = None, landing: LandingTuning = LandingTuning()):
+        self.cfg, self.mission, self.batch_size = cfg, mission, batch_size
+        self.controller = make_controller(controller, cfg, () if batch_size is None else (batch_size,))
+        self.output_mode = OutputMode(cfg.control.output_mode)
+        self.flights = [_Flight(cfg, landing) for _ in range(1 if batch_size is None else batch_size)]
+
+    # --- one flight's view (the session's) ----------------------------------------------------
+
+    @property
+    def flight(self) -> _Flight:
+        return self.flights[0]
+
+    @property
+    def estimate(self) -> StateEstimate | None:
+        return self.flight.estimate
+
+    @property
+    def estimator(self) -> StateEstimator:
+        return self.flight.estimator
+
+    @property
+    def failsafe(self) -> FailsafeMachine:
+        return self.flight.failsafe
+
+    @property
+    def step_name(self) -> str:
+        flight = self.flight
+        if flight.failsafe.state is not Failsafe.NOMINAL:
+            return f"failsafe {flight.failsafe.state.value}"
+        return flight.sequencer.step_name if flight.sequencer is not None else "preflight"
+
+    # --- before the flight ------------------------------------------------------------------
+
+    def observe(self, t_s: float, inputs):
+        """Estimate and relay mocap only (on the ground, before the flight): the pose to forward."""
+        return self._each(inputs, lambda f, i: f.observe(t_s, i))
+
+    def mocap_due(self, t_s: float):
+        """The accepted frame due for PX4 now, without a new estimate (while arming)."""
+        return self._each(None if self.batch_size is None else [None] * self.batch_size,
+                          lambda f, _: f.relay.due(t_s, f.estimator.accepted_pose))
+
+    def settled_s(self) -> float:
+        """How long the estimator has run (the first flight's; a few frames settle the filter)."""
+        flight = self.flight
+        return flight.estimate.t_s - flight.first_estimate_t_s if flight.estimate is not None else 0.0
+
+    def state_problems(self) -> list[str]:
+        return self.flight.state_problems()
+
+    def begin(self, t_s: float) -> tuple[Event, ...]:
+        """Fly the mission from where each flight's estimate stands (on the ground)."""
+        for flight in self.flights:
+            flight.rest_z_m = float(flight.estimate.chi[Chi.Z])
+            flight.sequencer = MissionSequencer(self.mission, flight.estimate.chi, vehicle=self.cfg)
+        return ()
+
+    def take_over(self, t_s: float, mode: FlightMode | None) -> tuple[AutopilotRequest, ...]:
+        """A vehicle this process did not launch, armed in the air: the autopilot lands it at once
+        on its own estimate; the companion never arms, never enters offboard, never interrupts a
+        landing the autopilot is already flying, and never holds first (a hold entered while the
+        vehicle moves down dips, then climbs back to where it began)."""
+        flight = self.flight
+        flight.rest_z_m = 0.0 if math.isnan(flight.rest_z_m) else flight.rest_z_m
+        flight.failsafe.land_now(t_s, safety.abort("takeover after restart"))
+        flight.outcome = "takeover: landed"
+        flight.autopilot_landing = True
+        why = ("the autopilot is already landing: watch it down" if mode is FlightMode.LAND
+               else "vehicle armed in the air: land")
+        flight.event(t_s, "takeover", {"why": why, "autopilot_mode": mode.value if mode is not None else None})
+        if mode is FlightMode.LAND:
+            return ()
+        flight.event(t_s, "autopilot land", {"why": "takeover"})
+        return (AutopilotRequest.LAND,)
+
+    def nothing_to_take_over(self, t_s: float) -> None:
+        """A takeover whose vehicle touched down and disarmed before this flight looked."""
+        self.flight.outcome = "takeover: already on the ground"
+        self.flight.event(t_s, "takeover", {"why": "the vehicle is disarmed: nothing to land"})
+
+    def take_events(self) -> tuple[Event, ...]:
+        """Events raised outside ``step`` (take-over), handed over once."""
+        events = tuple(self.flight.events)
+        self.flight.events.clear()
+        return events
+
+    # --- the step ---------------------------------------------------------------------------
+
+    def step(self, t_s: float, inputs):
+        """One tick: ``inputs`` is a :class:`CoreInputs` (one flight) or a sequence of
+        ``batch_size`` of them; the result is a :class:`CoreOutputs` or a list of them."""
+        lanes = self._lanes(inputs)
+        sensed = []
+        for flight, lane_inputs in zip(self.flights, lanes):
+            flight.events = []
+            if not flight.running:
+                sensed.append((None, [], None))
+                continue
+            sensed.append(flight.sense(t_s, lane_inputs))
+        flown = [flight.running and ref is not None and not flight.autopilot_landing
+                 for flight, (ref, _, _) in zip(self.flights, sensed)]
+        out_all = self._control(t_s, sensed, flown) if any(flown) else None
+        results = []
+        for k, (flight, lane_inputs, (ref, requests, forward)) in enumerate(zip(self.flights, lanes, sensed)):
+            if ref is None:  # not running: this step's events only
+                results.append(CoreOutputs(mocap_forward=forward, events=tuple(flight.events), running=False))
+                continue
+            out = setpoint = None
+            if flown[k]:
+                out = out_all if self.batch_size is None else lane_of(out_all, k)
+                hover = flight.hover_thrust_norm(lane_inputs)
+                allocate = to_actuator_setpoint if self.output_mode is OutputMode.TORQUE else to_attitude_setpoint
+                setpoint = allocate(out, self.cfg, hover)
+            setpoint, joint_command, duty, stop = flight.finish(t_s, lane_inputs, out, setpoint, requests)
+            results.append(CoreOutputs(
+                setpoint=setpoint, joint_command=joint_command, spool_duty=duty, spool_stop=stop,
+                mocap_forward=forward, requests=tuple(requests), events=tuple(flight.events),
+                row=flight.row(t_s, lane_inputs, out, setpoint, joint_command), running=flight.running))
+        return results[0] if self.batch_size is None else results
+
+    def _control(self, t_s: float, sensed, flown) -> ControlOutput:
+        """The law over every flight at once; a flight not flown this step (the autopilot lands
+        it, or it ended) gets a zero-error placeholder whose output is dropped."""
+        if self.batch_size is None:
+            est, ref = self.flight.estimate, sensed[0][0]
+            return self.controller.update(t_s, est.chi, est.dchi, ref.chi, ref.dchi, ref.ddchi)
+        zero = np.zeros(N_DOF)
+        rows = []
+        for flight, (ref, _, _), fly in zip(self.flights, sensed, flown):
+            if fly:
+                rows.append((flight.estimate.chi, flight.estimate.dchi, ref.chi, ref.dchi, ref.ddchi))
+            else:
+                placeholder = ref.chi if ref is not None else zero
+                rows.append((placeholder, zero, placeholder, zero, zero))
+        chi, dchi, chi_d, dchi_d, ddchi_d = (np.stack(parts) for parts in zip(*rows))
+        return self.controller.update(t_s, chi, dchi, chi_d, dchi_d, ddchi_d)
+
+    def _lanes(self, inputs) -> Sequence[CoreInputs]:
+        if self.batch_size is None:
+            return (inputs,)
+        if len(inputs) != self.batch_size:
+            raise InputRejected(f"inputs: {len(inputs)} flights given, the core steps {self.batch_size}")
+        return inputs
+
+    def _each(self, inputs, fn):
+        results = [fn(flight, lane) for flight, lane in zip(self.flights, self._lanes(inputs))]
+        return results[0] if self.batch_size is None else results
+
+
+__all__ = ["AutopilotRequest", "CoreInputs", "CoreOutputs", "FlightCore", "LandingTuning", "MocapRelay", "TickRow",
+           "hold_here", "lane_of"]
