@@ -2,8 +2,8 @@
 
     python benchmarks/mission_speed.py [--mission pick-and-place] [--repeats 3]
 
-Flies the mission on the ``sim`` backend exactly as ``aerograsp run`` does (asyncio app, 200 Hz
-loop, estimator, safety, controller, 1 kHz plant, flight log), without writing figures, and prints
+Flies the mission on the ``sim`` backend exactly as ``aerograsp run`` does (the flight session
+and its core at 200 Hz: estimator, safety, controller; 1 kHz plant, flight log), without writing figures, and prints
 the real-time factor (simulated seconds per wall second) per run and the best of the repeats.
 """
 
@@ -26,9 +26,9 @@ from missions import load_mission
 def fly_once(cfg, mission, seed: int, log_dir: Path) -> tuple[float, float, str]:
     backend = sim_backend(cfg, mission, seed)
     log = FlightLog(log_dir / f"seed{seed}.mcap", metadata={"mission": mission.id, "controller": "adaptive"})
-    companion = FlightSession(cfg, mission, backend.ports, log=log, truth=backend.truth)
+    session = FlightSession(cfg, mission, backend.ports, log=log, truth=backend.truth)
     t0 = time.perf_counter()
-    result = asyncio.run(companion.run())
+    result = asyncio.run(session.run())
     return time.perf_counter() - t0, result.sim_time_s, result.outcome
 
 

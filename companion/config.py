@@ -522,6 +522,23 @@ class SafetyConfig(Section):
 
 
 @dataclass(frozen=True)
+class LandingConfig(Section):
+    """The companion's own landing (companion/core/flight_core.py): touchdown, spool-down, hand-over."""
+
+    touchdown_height_m: float = spec(0.03, lo=0.005, hi=0.5, basis="ASM", doc="within this of the resting height ...")
+    touchdown_speed_m_s: float = spec(0.1, lo=0.01, hi=1.0, basis="ASM", doc="... and slower than this ...")
+    touchdown_hold_s: float = spec(0.5, lo=0.0, hi=10.0, basis="ASM", doc="... for this long: touched down, disarm")
+    below_rest_m: float = spec(0.05, lo=0.0, hi=0.5, basis="ASM", doc="the landing reference ends this far under the "
+                               "resting height, to press the feet down")
+    spool_down_height_m: float = spec(0.06, lo=0.0, hi=1.0, basis="ASM", doc="landing this close to the resting "
+                                      "height: ramp the thrust down (the law would hover the vehicle weightless there)")
+    spool_down_s: float = spec(1.0, lo=0.1, hi=10.0, basis="ASM", doc="from full to no thrust, like PX4's land "
+                               "detector sequence")
+    timeout_s: float = spec(30.0, lo=1.0, hi=600.0, basis="ASM", doc="a companion landing not finished by then is "
+                            "handed to the autopilot")
+
+
+@dataclass(frozen=True)
 class HardwareConfig(Section):
     """How the vehicle's devices are set up; *where* they are attached is the site's (:class:`SiteConfig`)."""
     natnet_rigid_body: str = spec("uam", basis="ASM", doc="rigid-body name (or numeric id) in Motive")
@@ -562,6 +579,7 @@ class VehicleConfig(Section):
     sim: SimConfig = _sub(SimConfig)
     truth: TruthTolerances = _sub(TruthTolerances)
     safety: SafetyConfig = _sub(SafetyConfig)
+    landing: LandingConfig = _sub(LandingConfig)
     hardware: HardwareConfig = _sub(HardwareConfig)
 
     def check(self) -> None:

@@ -149,7 +149,7 @@ def probe_dynamixel(hw: HardwareConfig, port: str, usb: UsbDevice | None, detail
                        "plug the U2D2 in; `lsusb` must list 0403:6014")
     if not os.path.exists(port):
         report.problem(f"dynamixel = {port!r} does not exist",
-                       f"install systemd/99-aerograsp.rules (the /dev/aerograsp-u2d2 link), or set dynamixel in the "
+                       "install systemd/99-aerograsp.rules (the /dev/aerograsp-u2d2 link), or set dynamixel in the "
                        "site file or pass --dynamixel")
         return report
     ids = parse_ids(hw)

@@ -26,13 +26,13 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
-from dataclasses import dataclass, field
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Protocol, Sequence
 
 import numpy as np
 
 from companion import frames
-from companion.config import VehicleConfig
+from companion.config import LandingConfig, VehicleConfig
 from companion.core import safety
 from companion.core.control import make_controller
 from companion.core.control.allocation import (ControlOutput, to_actuator_setpoint, to_attitude_setpoint,
@@ -51,17 +51,22 @@ MOCAP_FORWARD_HZ = 50.0  # ODOMETRY to PX4 at 30–50 Hz [SRC: reference/mavlink
 MOCAP_FORWARD_SLACK_S = 0.001  # a tick up to 1 ms early still forwards (loop jitter; the link allows as much)
 
 
-@dataclass(frozen=True)
-class LandingTuning:
-    """The companion's own landing [ASM: chosen on the simulator, to be checked on the rig]."""
+class ReferenceSource(Protocol):
+    """Where a flight's reference comes from: the mission sequencer
+    (:class:`missions.MissionSequencer`), or a scripted trajectory given to :meth:`FlightCore.begin`."""
 
-    touchdown_height_m: float = 0.03  # above the resting height
-    touchdown_speed_m_s: float = 0.1
-    touchdown_hold_s: float = 0.5
-    below_rest_m: float = 0.05  # the landing reference ends this far under the resting height, to press down
-    spool_down_height_m: float = 0.06  # landing this close to the resting height: ramp the thrust down
-    spool_down_s: float = 1.0  # from full to no thrust, like PX4's land detector sequence
-    timeout_s: float = 30.0  # a companion landing not finished by then is handed to the autopilot
+    step_name: str
+    step_index: int
+    finished: bool
+    tracked_window_s: tuple[float | None, float | None]  # (end of take-off, start of landing)
+
+    def update(self, t_s: float, chi_now: np.ndarray, band_closed: bool | None) -> tuple[Reference, list[str]]: ...
+
+    def current_reference(self) -> Reference: ...
+
+    def is_tracked(self, t_s: float) -> bool: ...
+
+    def release_done(self) -> None: ...
 
 
 class AutopilotRequest(enum.Enum):
@@ -153,14 +158,15 @@ def lane_of(out: ControlOutput, i: int) -> ControlOutput:
 class _Flight:
     """The discrete state of one flight: everything but the control law's."""
 
-    def __init__(self, cfg: VehicleConfig, landing: LandingTuning):
-        self.cfg, self.landing_tuning = cfg, landing
+    def __init__(self, cfg: VehicleConfig):
+        self.cfg = cfg
+        self.landing_cfg: LandingConfig = cfg.landing
         self.estimator = StateEstimator(tuning=cfg.estimator, safety=cfg.safety)
         self.hover_thrust = HoverThrustEstimator(cfg.control.hover_thrust_norm) \
             if cfg.control.hover_thrust_estimator else None
         self.failsafe = FailsafeMachine(cfg.safety)
         self.relay = MocapRelay()
-        self.sequencer: MissionSequencer | None = None
+        self.sequencer: ReferenceSource | None = None
         self.estimate: StateEstimate | None = None
         self.reference: Reference | None = None  # this step's
         self.dt_s = 0.0  # since the previous step
@@ -278,7 +284,7 @@ class _Flight:
         if self.landing():
             setpoint = self._landing_setpoint(t_s, est, setpoint, requests)
         self._note_thrust_sent(self.dt_s, setpoint, est)
-        joint_command = to_joint_command(out, ref.chi, self.cfg)
+        joint_command = to_joint_command(out, ref.chi, self.cfg.joints)
         duty, stop = self._drive_release(t_s, inputs.spool)
         if self.landing() and self._touched_down(t_s, est):
             requests.append(AutopilotRequest.DISARM)
@@ -365,7 +371,7 @@ class _Flight:
             self.land_from = (est.chi[Chi.XY].copy(), float(est.chi[Chi.Z]), t_s)
         xy, z0, t0 = self.land_from
         speed = self.cfg.safety.land_speed_m_s
-        target = self.rest_z_m - self.landing_tuning.below_rest_m
+        target = self.rest_z_m - self.landing_cfg.below_rest_m
         z = max(z0 - speed * (t_s - t0), target)
         chi = base.chi.copy()
         chi[Chi.POS] = (xy[0], xy[1], z)
@@ -379,31 +385,31 @@ class _Flight:
         """Near the floor the thrust ramps down so the vehicle settles on its feet (the law would
         otherwise hover it weightless at the resting height); a landing that takes too long is
         handed to the autopilot."""
-        tuning = self.landing_tuning
+        landing = self.landing_cfg
         if math.isnan(self.landing_since_s):
             self.landing_since_s = t_s
-        if t_s - self.landing_since_s > tuning.timeout_s and not self.autopilot_landing:
+        if t_s - self.landing_since_s > landing.timeout_s and not self.autopilot_landing:
             self.autopilot_landing = True
-            self.event(t_s, "autopilot land", {"why": f"landing not finished in {tuning.timeout_s:g} s"})
+            self.event(t_s, "autopilot land", {"why": f"landing not finished in {landing.timeout_s:g} s"})
             requests.insert(0, AutopilotRequest.LAND)
-        if est.chi[Chi.Z] > self.rest_z_m + tuning.spool_down_height_m and math.isnan(self.spool_down_since_s):
+        if est.chi[Chi.Z] > self.rest_z_m + landing.spool_down_height_m and math.isnan(self.spool_down_since_s):
             return setpoint
         if math.isnan(self.spool_down_since_s):
             self.spool_down_since_s = t_s
             self.event(t_s, "spool down", {})
-        factor = max(0.0, 1.0 - (t_s - self.spool_down_since_s) / tuning.spool_down_s)
+        factor = max(0.0, 1.0 - (t_s - self.spool_down_since_s) / landing.spool_down_s)
         return dataclasses.replace(setpoint, thrust_norm=float(setpoint.thrust_norm) * factor)
 
     def _touched_down(self, t_s: float, est: StateEstimate) -> bool:
-        tuning = self.landing_tuning
-        low = est.chi[Chi.Z] <= self.rest_z_m + tuning.touchdown_height_m \
-            and abs(est.dchi[Chi.Z]) < tuning.touchdown_speed_m_s
+        landing = self.landing_cfg
+        low = est.chi[Chi.Z] <= self.rest_z_m + landing.touchdown_height_m \
+            and abs(est.dchi[Chi.Z]) < landing.touchdown_speed_m_s
         if not low:
             self.touchdown_since_s = math.nan
             return False
         if math.isnan(self.touchdown_since_s):
             self.touchdown_since_s = t_s
-        return t_s - self.touchdown_since_s >= tuning.touchdown_hold_s
+        return t_s - self.touchdown_since_s >= landing.touchdown_hold_s
 
     def _note_thrust_sent(self, dt: float, setpoint: Setpoint, est: StateEstimate) -> None:
         """The vertical collective the rotors deliver: what was sent (after any landing override),
@@ -440,11 +446,11 @@ class FlightCore:
     """The companion's decisions for one flight (``batch_size=None``) or for N at once."""
 
     def __init__(self, cfg: VehicleConfig, mission: Mission | None, controller: str = "adaptive", *,
-                 batch_size: int | None = None, landing: LandingTuning = LandingTuning()):
+                 batch_size: int | None = None):
         self.cfg, self.mission, self.batch_size = cfg, mission, batch_size
         self.controller = make_controller(controller, cfg, () if batch_size is None else (batch_size,))
         self.output_mode = OutputMode(cfg.control.output_mode)
-        self.flights = [_Flight(cfg, landing) for _ in range(1 if batch_size is None else batch_size)]
+        self.flights = [_Flight(cfg) for _ in range(1 if batch_size is None else batch_size)]
 
     # --- one flight's view (the session's) ----------------------------------------------------
 
@@ -490,12 +496,15 @@ class FlightCore:
     def state_problems(self) -> list[str]:
         return self.flight.state_problems()
 
-    def begin(self, t_s: float) -> tuple[Event, ...]:
-        """Fly the mission from where each flight's estimate stands (on the ground)."""
-        for flight in self.flights:
+    def begin(self, t_s: float, reference: ReferenceSource | Sequence[ReferenceSource] | None = None) -> None:
+        """Fly from where each flight's estimate stands: the mission (its sequencer, from the
+        estimated start on the ground), or ``reference`` (one source per flight of a batch)."""
+        sources = [None] * len(self.flights) if reference is None else \
+            [reference] if self.batch_size is None else list(reference)
+        for flight, source in zip(self.flights, sources, strict=True):
             flight.rest_z_m = float(flight.estimate.chi[Chi.Z])
-            flight.sequencer = MissionSequencer(self.mission, flight.estimate.chi, vehicle=self.cfg)
-        return ()
+            flight.sequencer = source if source is not None else \
+                MissionSequencer(self.mission, flight.estimate.chi, vehicle=self.cfg)
 
     def take_over(self, t_s: float, mode: FlightMode | None) -> tuple[AutopilotRequest, ...]:
         """A vehicle this process did not launch, armed in the air: the autopilot lands it at once
@@ -551,8 +560,8 @@ class FlightCore:
             if flown[k]:
                 out = out_all if self.batch_size is None else lane_of(out_all, k)
                 hover = flight.hover_thrust_norm(lane_inputs)
-                allocate = to_actuator_setpoint if self.output_mode is OutputMode.TORQUE else to_attitude_setpoint
-                setpoint = allocate(out, self.cfg, hover)
+                setpoint = to_actuator_setpoint(out, self.cfg.rotors, self.cfg.control, hover) \
+                    if self.output_mode is OutputMode.TORQUE else to_attitude_setpoint(out, self.cfg.control, hover)
             setpoint, joint_command, duty, stop = flight.finish(t_s, lane_inputs, out, setpoint, requests)
             results.append(CoreOutputs(
                 setpoint=setpoint, joint_command=joint_command, spool_duty=duty, spool_stop=stop,
@@ -589,5 +598,5 @@ class FlightCore:
         return results[0] if self.batch_size is None else results
 
 
-__all__ = ["AutopilotRequest", "CoreInputs", "CoreOutputs", "FlightCore", "LandingTuning", "MocapRelay", "TickRow",
+__all__ = ["AutopilotRequest", "CoreInputs", "CoreOutputs", "FlightCore", "MocapRelay", "ReferenceSource", "TickRow",
            "hold_here", "lane_of"]

@@ -401,7 +401,7 @@ def test_end_to_end_the_controller_flies_through_the_wire():
                 dchi_d[2], ddchi_d[2] = climb_m * ds / climb_s, climb_m * dds / climb_s ** 2
                 out = controller.update(t, est.chi, est.dchi, chi_d, dchi_d, ddchi_d)
                 await h.link.send_mocap(world_pose(world, lock, clock))
-                await h.link.send_setpoint(to_attitude_setpoint(out, cfg))
+                await h.link.send_setpoint(to_attitude_setpoint(out, cfg.control))
                 if not offboard:
                     await h.link.start_offboard()
                     offboard = True

@@ -1,12 +1,17 @@
-"""Closed loops on the simulated UAM: the plant at 1 kHz, a controller at 200 Hz on the plant's
-true state plus simple sensor noise, the allocation, and the PX4-like autopilot at 250 Hz.
+"""Closed loops on the simulated UAM through the flight core: the simulated world (the plant at
+1 kHz, its sensors, the PX4 stand-in at 250 Hz on its own estimate) stepped by ``SimWorld.step_to``,
+and ``FlightCore.step`` at 200 Hz on what the sensors deliver (its estimator, failsafe, control law
+and allocation), with a scripted reference in place of a mission.
 
 Unless a test says otherwise: attitude mode, the arm's servos in position mode (see
-``test_current_mode_needs_a_faster_loop_than_200_hz`` for why), no wind, and the hover-thrust
-calibration that matches the simulated rotors (m g / 4 f_max). Flights that start in the air
-begin with one second of the autopilot's own HOLD, as a real take-over from HOLD would, so that
-the plant's start-up transient (the arm settling onto its servos, the autopilot's rate integrator
-taking up the arm's moment) is not charged to the law.
+``test_current_mode_needs_a_faster_loop_than_200_hz`` for why), no wind, the nominal vehicle as the
+simulator's truth, and the hover-thrust calibration that matches the simulated rotors
+(m g / 4 f_max). Flights start with the autopilot's own HOLD while the companion's estimator takes
+up the mocap stream; those that start in the air then have one second of the same law holding the
+start pose before it is reset and the flight begins, so that the plant's start-up transient (the
+arm settling onto its servos, the autopilot's rate integrator taking up the arm's moment) is not
+charged to the flight. (PX4's HOLD on its own estimate leaves the vehicle swinging by several
+centimetres for seconds after that transient, which would be.)
 """
 
 from __future__ import annotations
@@ -18,29 +23,31 @@ import pytest
 
 from companion.config import load_vehicle, with_changes
 from companion.core.control import make_controller
-from companion.core.control.allocation import to_actuator_setpoint, to_attitude_setpoint, to_joint_command
+from companion.core.flight_core import CoreInputs, FlightCore
+from companion.runtime.session import ESTIMATOR_SETTLE_S
 from companion.frames import GRAVITY_M_S2
 from companion.model import ModelParams, UamModel
-from sim.autopilot import Px4StandIn
-from sim.px4_estimator import AngularVelocityFilter
+from companion.types import N_DOF, Chi, FlightMode, Reference
 from sim.gripper import SceneObject
 from sim.plant import Plant, Scene
-from sim.world import AUTOPILOT_DIVIDER  # the autopilot's loops at 250 Hz, as the simulated world runs them
+from sim.world import SimWorld
 
 _SHIPPED = load_vehicle()
 # These tests pin the law as printed (N and N·m, departure 3 off) with the law's joint torques sent
-# as Goal Current; the shipped defaults (gains per unit inertia, servo position mode) are tested
-# where they are named.
+# as Goal Current, on the configured hover thrust (departure 4 off: a take-over in the air has no
+# record of the thrust the autopilot was giving); the shipped defaults (gains per unit inertia,
+# servo position mode) are tested where they are named.
 BASE = with_changes(_SHIPPED, joints=with_changes(_SHIPPED.joints, mode="current"),
-                  control=with_changes(_SHIPPED.control, adaptive=with_changes(_SHIPPED.control.adaptive, gain_units="physical")))
+                    control=with_changes(_SHIPPED.control, hover_thrust_estimator=False,
+                                         adaptive=with_changes(_SHIPPED.control.adaptive, gain_units="physical")))
 G = GRAVITY_M_S2
 TAKEOFF_ALPHA = (0.0, np.radians(110.0))  # SRC: scenario 1
 ARM_DOWN = (0.0, 0.0)
-ATTITUDE_DOFS = [0, 1, 2, 5, 6, 7]
-# simple sensor noise on the true state (the estimator is tested elsewhere); ASM figures of config
-NOISE_POS_M, NOISE_ATT_RAD = BASE.sim.mocap.pos_noise_m, BASE.sim.mocap.att_noise_rad
-NOISE_VEL_M_S, NOISE_RATE_RAD_S, NOISE_JOINT_RATE_RAD_S = 0.005, BASE.sim.imu.gyro_noise_rad_s, 0.01
-ENCODER_STEP_RAD = 2 * np.pi / BASE.sim.encoder.counts_per_rev
+ATTITUDE_DOFS = [Chi.X, Chi.Y, Chi.Z, Chi.YAW, Chi.ALPHA1, Chi.ALPHA2]
+# PX4's HOLD, on an estimate that aligned its tilt from one IMU sample in the air (≈ 5° off through
+# the IMU's turn-on bias), swings the vehicle by up to 15 cm and is within 5 mm after 7.5 s
+# (measured): tests that need the take-over to begin at the reference wait that long
+RECENTRED_S = 8.0
 
 
 def vehicle(output_mode="attitude", joints="position", wind=False, adaptive=None, **control):
@@ -53,9 +60,11 @@ def vehicle(output_mode="attitude", joints="position", wind=False, adaptive=None
 
 @dataclass
 class Flight:
-    t_s: np.ndarray  # controller steps, from the take-over
+    t_s: np.ndarray  # core steps, from the take-over
     chi: np.ndarray  # true state at those steps
     dchi: np.ndarray
+    chi_est: np.ndarray  # what the law saw
+    dchi_est: np.ndarray
     chi_d: np.ndarray
     tau: np.ndarray
     diagnostics: dict
@@ -63,65 +72,95 @@ class Flight:
     events: list
 
 
+class Scripted:
+    """A reference given as a function of the time since the take-over, tracked throughout."""
+
+    step_name, step_index, finished = "scripted", 0, False
+
+    def __init__(self, reference, t0_s: float):
+        self._reference, self._t0_s = reference, t0_s
+        self.tracked_window_s = (t0_s, None)
+        self._last: Reference | None = None
+
+    def update(self, t_s, chi_now, band_closed):
+        chi, dchi, ddchi = self._reference(t_s - self._t0_s)
+        self._last = Reference(t_s, np.asarray(chi, dtype=float), np.asarray(dchi, dtype=float),
+                               np.asarray(ddchi, dtype=float), self.step_name)
+        return self._last, []
+
+    def current_reference(self) -> Reference:
+        return self._last if self._last is not None else self.update(self._t0_s, None, None)[0]
+
+    def is_tracked(self, t_s: float) -> bool:
+        return True
+
+    def release_done(self) -> None:
+        pass
+
+
 def hold(chi_d):
-    chi_d, zero = np.asarray(chi_d, dtype=float), np.zeros(8)
+    chi_d, zero = np.asarray(chi_d, dtype=float), np.zeros(N_DOF)
     return lambda t: (chi_d, zero, zero)
+
+
+def _inputs(world: SimWorld) -> CoreInputs:
+    return CoreInputs(pose=world.mocap(), telemetry=world.telemetry(), joints=world.joint_state(),
+                      spool=world.spool_state())
 
 
 def fly(cfg, name, seconds, reference, scene=None, settle_s=1.0, seed=0, loop_hz=None, watch=None) -> Flight:
     scene = scene or Scene(start_pos_enu_m=(0.0, 0.0, 1.0), start_alpha_rad=TAKEOFF_ALPHA)
     if loop_hz:
         cfg = with_changes(cfg, loop=with_changes(cfg.loop, rate_hz=loop_hz))
-    plant, autopilot = Plant(cfg, scene, seed=seed), Px4StandIn(cfg)
-    controller = make_controller(name, cfg)
-    rng = np.random.default_rng(seed + 1000)
-    start = plant.chi
-    hold_dt = AUTOPILOT_DIVIDER * plant.dt_s
-    # these tests isolate the controllers: the autopilot flies on the plant's true state, its
-    # body rates through PX4's control-path gyro filters
-    gyro = AngularVelocityFilter(1.0 / hold_dt)
-
-    def filtered_rates():
-        gyro.update(hold_dt, plant.omega_flu_rad_s.tolist())
-        return np.array(gyro.rates), np.array(gyro.angular_accel)
-
-    for _ in range(int(round(settle_s / hold_dt))):
-        plant.set_motor_outputs(autopilot.position_hold(hold_dt, start[0:3], np.zeros(3), start[5], plant.pos_enu_m,
-                                                        plant.vel_enu_m_s, plant.q_wxyz, *filtered_rates()))
-        plant.step(AUTOPILOT_DIVIDER)
-    t0, ratio = plant.t_s, int(round(cfg.sim.physics_rate_hz / cfg.loop.rate_hz))
-    attitude_mode = cfg.control.output_mode == "attitude"
-    log = {"t": [], "chi": [], "dchi": [], "chi_d": [], "tau": []}
+    world = SimWorld(cfg, scene, seed=seed)
+    commander = world.commander
+    commander.armed, commander.armed_t_s = True, world.t_s
+    if not world.plant.on_ground:
+        commander.took_off = True
+        commander.set_mode(FlightMode.HOLD)  # PX4 holds while the estimators take up the mocap stream
+    core = FlightCore(cfg, None, name)
+    period = 1.0 / cfg.loop.rate_hz
+    log = {"t": [], "chi": [], "dchi": [], "chi_est": [], "dchi_est": [], "chi_d": [], "tau": []}
     diagnostics: dict[str, list] = {}
-    for k in range(int(round(seconds / plant.dt_s))):
-        if k % ratio == 0:
-            t = plant.t_s - t0
-            chi, dchi = plant.chi, plant.dchi
-            chi_d, dchi_d, ddchi_d = reference(t)
-            measured = chi + np.r_[rng.normal(0, NOISE_POS_M, 3), rng.normal(0, NOISE_ATT_RAD, 3), 0.0, 0.0]
-            measured[6:8] = np.round(chi[6:8] / ENCODER_STEP_RAD) * ENCODER_STEP_RAD
-            rates = dchi + np.r_[rng.normal(0, NOISE_VEL_M_S, 3), rng.normal(0, NOISE_RATE_RAD_S, 3),
-                                 rng.normal(0, NOISE_JOINT_RATE_RAD_S, 2)]
-            out = controller.update(t, measured, rates, chi_d, dchi_d, ddchi_d)
-            joint = to_joint_command(out, chi_d, cfg)
-            plant.set_joint_goal(joint.mode, joint.goal_current_a if joint.goal_current_a is not None else joint.goal_alpha_rad)
-            setpoint = to_attitude_setpoint(out, cfg) if attitude_mode else to_actuator_setpoint(out, cfg)
-            for key, value in (("t", t), ("chi", chi), ("dchi", dchi), ("chi_d", chi_d), ("tau", out.tau)):
-                log[key].append(value)
-            for key, value in out.diagnostics.items():
-                diagnostics.setdefault(key, []).append(np.copy(value))
-            if watch:
-                watch(t, plant)
-        if k % AUTOPILOT_DIVIDER == 0:
-            if attitude_mode:
-                motors = autopilot.attitude(hold_dt, setpoint, plant.q_wxyz, *filtered_rates())
-            else:
-                motors = autopilot.actuators(setpoint)
-            plant.set_motor_outputs(motors)
-        plant.step()
-    events = [(t - t0, kind, detail) for t, kind, detail in plant.events]
-    return Flight(np.array(log["t"]), np.array(log["chi"]), np.array(log["dchi"]), np.array(log["chi_d"]),
-                  np.array(log["tau"]), {k: np.array(v) for k, v in diagnostics.items()}, plant, events)
+
+    def tick(t: float, record: bool) -> None:
+        world.step_to(t)
+        chi, dchi = world.plant.chi, world.plant.dchi
+        out = core.step(t, _inputs(world))
+        assert out.running and out.setpoint is not None, out.events
+        if out.mocap_forward is not None:
+            commander.external_pose(out.mocap_forward)
+        commander.offboard_setpoint(out.setpoint)
+        goal = out.joint_command
+        world.set_joint_goal(goal.mode, goal.goal_current_a if goal.goal_current_a is not None else goal.goal_alpha_rad)
+        if commander.mode is not FlightMode.OFFBOARD:
+            assert commander.set_mode(FlightMode.OFFBOARD) == 0  # the setpoint stream flows
+        if not record:
+            return
+        row = out.row
+        for key, value in (("t", t - t0), ("chi", chi), ("dchi", dchi), ("chi_est", row.estimate.chi),
+                           ("dchi_est", row.estimate.dchi), ("chi_d", row.reference.chi), ("tau", row.control.tau)):
+            log[key].append(value)
+        for key, value in row.control.diagnostics.items():
+            diagnostics.setdefault(key, []).append(np.copy(value))
+        if watch:
+            watch(t - t0, world.plant)
+
+    t = 0.0
+    # PX4 holds while the companion's filter takes up a few frames, then for the rest of ``settle_s``
+    while core.settled_s() < ESTIMATOR_SETTLE_S or t < settle_s:
+        world.step_to(t)
+        forward = core.observe(t, _inputs(world))
+        if forward is not None:
+            commander.external_pose(forward)
+        t += period
+    t0 = t
+    core.begin(t0, Scripted(reference, t0))
+    for k in range(int(round(seconds / period))):
+        tick(t0 + k * period, record=True)
+    events = [(t - t0, kind, detail) for t, kind, detail in world.plant.events]
+    return Flight(*(np.array(log[key]) for key in ("t", "chi", "dchi", "chi_est", "dchi_est", "chi_d", "tau")),
+                  {k: np.array(v) for k, v in diagnostics.items()}, world.plant, events)
 
 
 def start_pose(alpha=TAKEOFF_ALPHA, z=1.0):
@@ -132,17 +171,17 @@ def start_pose(alpha=TAKEOFF_ALPHA, z=1.0):
 
 def test_hover_holds_position_under_mocap_noise():
     # three seconds of HOLD first: the autopilot's own loop needs that to re-centre after start-up
-    flight = fly(vehicle(), "adaptive", 6.0, hold(start_pose()), settle_s=3.0)
+    flight = fly(vehicle(), "adaptive", 6.0, hold(start_pose()), settle_s=RECENTRED_S)
     err = np.linalg.norm(flight.chi[:, 0:3] - flight.chi_d[:, 0:3], axis=-1)
     assert err[0] < 0.005
-    assert err.max() < 0.03  # m, over the whole 6 s after the take-over (measured 0.021)
+    assert err.max() < 0.03  # m, over the whole 6 s after the take-over (measured 0.010)
     assert np.sqrt(np.mean(err[flight.t_s > 2.0] ** 2)) < 0.012  # (measured 0.008)
     assert np.abs(flight.chi[:, 3:5]).max() < np.radians(2.0)
 
 
 def test_step_in_x_is_tracked_with_bounded_overshoot():
     goal = start_pose() + [0.5, 0, 0, 0, 0, 0, 0, 0]
-    flight = fly(vehicle(), "adaptive", 10.0, hold(goal))
+    flight = fly(vehicle(), "adaptive", 10.0, hold(goal), settle_s=RECENTRED_S)
     x = flight.chi[:, 0]
     overshoot = (x.max() - 0.5) / 0.5
     assert 0.1 < overshoot < 0.35  # the paper's Φx = 1, Λx = 2: an underdamped ≈ 0.8 rad/s loop (measured 28 %)
@@ -173,7 +212,10 @@ def test_torque_mode_pays_the_arms_gravity_moment_with_a_static_pitch_error():
     torque only through a standing sliding error, s_θ ≈ −g_θ/Λθ; the thrust axis then sits off
     the desired one and the position settles away from its reference. Attitude mode does not
     have this: the autopilot's rate integrator carries the moment."""
-    flight = fly(vehicle("torque"), "adaptive", 8.0, hold(start_pose()))
+    cfg = vehicle("torque")
+    # the stand-off grows past the failsafe's tracking limit: that would land it, this test watches it
+    cfg = with_changes(cfg, safety=with_changes(cfg.safety, max_position_error_m=5.0))
+    flight = fly(cfg, "adaptive", 8.0, hold(start_pose()))
     g_theta = flight.plant.model.gravity(flight.chi[-1])[4]  # the true model (nothing held)
     assert g_theta == pytest.approx(0.34, abs=0.02)
     late = flight.t_s > 6.0
@@ -321,7 +363,7 @@ def test_payload_grasped_mid_flight_is_absorbed():
         return chi, dchi, ddchi
 
     plant_models = {}
-    flight = fly(vehicle(), "adaptive", 13.0, dip, scene=scene,
+    flight = fly(vehicle(), "adaptive", 13.0, dip, scene=scene, settle_s=RECENTRED_S,
                  watch=lambda t, plant: plant_models.setdefault("before", plant.model))
     attached = [t for t, kind, _ in flight.events if kind == "payload_attached"]
     assert len(attached) == 1 and 2.0 < attached[0] < 4.5

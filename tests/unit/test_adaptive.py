@@ -14,6 +14,7 @@ from companion.core.control.pid import MC_RATE_I, MC_RATE_INT_LIM
 from companion.frames import body_z_axis_from_euler, euler_torque_to_body_torque
 from companion.errors import InputRejected
 from companion.model import ModelParams, UamModel
+from companion.types import Chi
 
 _SHIPPED = load_vehicle()
 # These tests pin the law as printed (N and N·m, departure 3 off) with the law's joint torques sent
@@ -54,12 +55,12 @@ def test_attitude_mode_is_the_printed_law_on_position_yaw_and_arm():
     dofs = ATTITUDE_MODE_DOFS
     e, de = (CHI - CHI_D)[dofs], (DCHI - DCHI_D)[dofs]
     np.testing.assert_allclose(out.tau[dofs], paper_law(e, de, np.full(3, 0.1)), rtol=1e-12)
-    np.testing.assert_array_equal(out.tau[3:5], 0.0)
+    np.testing.assert_array_equal(out.tau[Chi.ROLL_PITCH], 0.0)
     np.testing.assert_array_equal(out.torque_body_flu_nm, 0.0)
-    force = out.tau[0:3] + [0, 0, WEIGHT_N]  # departure 1
+    force = out.tau[Chi.POS] + [0, 0, WEIGHT_N]  # departure 1
     np.testing.assert_allclose(out.force_world_n, force, rtol=1e-12)
-    assert out.thrust_n == pytest.approx(force @ body_z_axis_from_euler(CHI[3:6]))
-    assert out.rpy_des_rad[2] == CHI_D[5]
+    assert out.thrust_n == pytest.approx(force @ body_z_axis_from_euler(CHI[Chi.RPY]))
+    assert out.rpy_des_rad[2] == CHI_D[Chi.YAW]
     axis = frames.euler_zyx_to_rotmat(out.rpy_des_rad)[:, 2]
     np.testing.assert_allclose(np.cross(axis, force), 0.0, atol=1e-12)  # departure 2: thrust along F
     assert out.diagnostics["s_norm"] == pytest.approx(np.linalg.norm(de + PHI[dofs] * e))
@@ -70,11 +71,11 @@ def test_torque_mode_runs_all_eight_dofs_and_maps_torques_to_the_body():
     out = ctl.update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
     # first step: the roll/pitch reference starts at the measured attitude (bumpless)
     ref = CHI_D.copy()
-    ref[3:5] = CHI[3:5]
+    ref[Chi.ROLL_PITCH] = CHI[Chi.ROLL_PITCH]
     e, de = CHI - ref, DCHI - DCHI_D
     np.testing.assert_allclose(out.tau, paper_law(e, de, np.full(3, 0.1)), rtol=1e-12)
-    np.testing.assert_allclose(out.torque_body_flu_nm, euler_torque_to_body_torque(CHI[3:6], out.tau[3:6]), rtol=1e-12)
-    np.testing.assert_array_equal(out.joint_torque_nm, out.tau[6:8])
+    np.testing.assert_allclose(out.torque_body_flu_nm, euler_torque_to_body_torque(CHI[Chi.RPY], out.tau[Chi.RPY]), rtol=1e-12)
+    np.testing.assert_array_equal(out.joint_torque_nm, out.tau[Chi.ALPHA])
     assert out.diagnostics["xi_norm"] == pytest.approx(np.sqrt(e @ e + de @ de))
 
 
@@ -234,9 +235,9 @@ def test_departure_3_gains_per_unit_inertia_on_position_and_joints_as_printed_on
     """τ = D·(printed law), D = diag M̂ at hover with the arm at (0°, 90°) on x, y, z, α1, α2 and 1
     on φ, θ, ψ; ``attitude_gain_units = "inertia"`` is the previous rule, D = diag M̂ throughout."""
     d = gain_scale(per_axis().control.adaptive, NOMINAL)
-    np.testing.assert_allclose(d[:3], CFG.control.nominal_mass_kg, rtol=1e-9)
-    np.testing.assert_array_equal(d[3:6], 1.0)
-    np.testing.assert_allclose(d[6:], M_HAT[6:], rtol=1e-12)
+    np.testing.assert_allclose(d[Chi.POS], CFG.control.nominal_mass_kg, rtol=1e-9)
+    np.testing.assert_array_equal(d[Chi.RPY], 1.0)
+    np.testing.assert_allclose(d[Chi.ALPHA], M_HAT[Chi.ALPHA], rtol=1e-12)
     np.testing.assert_allclose(gain_scale(per_axis(attitude_gain_units="inertia").control.adaptive, NOMINAL), M_HAT, rtol=1e-12)
     np.testing.assert_array_equal(gain_scale(cfg_with("torque").control.adaptive, NOMINAL), np.ones(8))  # "physical": the printed law
     for cfg in (per_axis(**PRINTED_ROWS), per_axis(attitude_gain_units="inertia", **PRINTED_ROWS)):
@@ -251,32 +252,32 @@ def test_departure_3_why_per_unit_of_inertia_the_attitude_rows_cannot_hold_the_f
     error; as printed ≈ 2.0 N·m/rad, 0.17 rad. And the printed reading is the one that puts the
     attitude loop (Λθ/J ≈ 21 s⁻¹) above 5× the position loop and below the rotors' 1/τ = 25 s⁻¹."""
     folded = np.array([0, 0, 1.0, 0, 0, 0, 0, np.radians(110.0)])
-    arm_moment_nm = NOMINAL.gravity(folded)[4]
+    arm_moment_nm = NOMINAL.gravity(folded)[Chi.PITCH]
     assert arm_moment_nm == pytest.approx(0.33, abs=0.01)
     pitched = folded + [0, 0, 0, 0, 0.01, 0, 0, 0]
 
     def stiffness(cfg):
         ctl = make_controller("adaptive", cfg)
         ctl.update(0.0, folded, Z8, folded, Z8, Z8)  # the first step starts the roll/pitch reference here
-        return -ctl.update(0.005, pitched, Z8, folded, Z8, Z8).tau[4] / 0.01
+        return -ctl.update(0.005, pitched, Z8, folded, Z8, Z8).tau[Chi.PITCH] / 0.01
 
     per_inertia, printed = stiffness(per_axis(attitude_gain_units="inertia", **PRINTED_ROWS)), stiffness(per_axis(**PRINTED_ROWS))
-    slope = PHI[4] * (LAM[4] + 0.1 / np.sqrt(CFG.control.adaptive.delta))  # K̂0(0) = 0.1
-    assert per_inertia == pytest.approx(slope * M_HAT[4], rel=0.02) and arm_moment_nm / per_inertia > 2.0
+    slope = PHI[Chi.PITCH] * (LAM[Chi.PITCH] + 0.1 / np.sqrt(CFG.control.adaptive.delta))  # K̂0(0) = 0.1
+    assert per_inertia == pytest.approx(slope * M_HAT[Chi.PITCH], rel=0.02) and arm_moment_nm / per_inertia > 2.0
     assert printed == pytest.approx(slope, rel=0.02) and arm_moment_nm / printed < 0.2
-    assert 5 * LAM[0] < LAM[4] / M_HAT[4] < 1.0 / CFG.rotors.time_constant_s
+    assert 5 * LAM[Chi.X] < LAM[Chi.PITCH] / M_HAT[Chi.PITCH] < 1.0 / CFG.rotors.time_constant_s
 
 
 def test_departure_5_feeds_the_nominal_gravity_moment_forward_on_the_attitude_rows_in_torque_mode():
     no_load = make_controller("adaptive", per_axis(**PRINTED_ROWS)).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
     fed = make_controller("adaptive", per_axis(attitude_integrator=False)).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
     expected = no_load.tau.copy()
-    expected[3:6] += NOMINAL.gravity(CHI)[3:6]  # the vehicle as built: no payload
+    expected[Chi.RPY] += NOMINAL.gravity(CHI)[Chi.RPY]  # the vehicle as built: no payload
     np.testing.assert_allclose(fed.tau, expected, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(fed.torque_body_flu_nm, euler_torque_to_body_torque(CHI[3:6], fed.tau[3:6]), rtol=1e-12)
+    np.testing.assert_allclose(fed.torque_body_flu_nm, euler_torque_to_body_torque(CHI[Chi.RPY], fed.tau[Chi.RPY]), rtol=1e-12)
     # attitude mode: the autopilot closes those rows, nothing is added
     in_attitude = make_controller("adaptive", per_axis("attitude")).update(0.0, CHI, DCHI, CHI_D, DCHI_D, Z8)
-    np.testing.assert_array_equal(in_attitude.tau[3:5], 0.0)
+    np.testing.assert_array_equal(in_attitude.tau[Chi.ROLL_PITCH], 0.0)
 
 
 def test_departure_6_integrates_the_attitude_sliding_error_with_the_autopilots_rate_integrator():
@@ -287,17 +288,17 @@ def test_departure_6_integrates_the_attitude_sliding_error_with_the_autopilots_r
     np.testing.assert_allclose(k_i, [2.6, 2.6, 0.12], rtol=0.01)
     ctl, printed = make_controller("adaptive", cfg), make_controller("adaptive", per_axis(**PRINTED_ROWS))
     level = CHI.copy()
-    level[3:5] = 0.0
+    level[Chi.ROLL_PITCH] = 0.0
     chi_d = level.copy()
-    chi_d[5] = level[5] - 0.05  # a held yaw error: ψ is not re-referenced by the mapping
+    chi_d[Chi.YAW] = level[Chi.YAW] - 0.05  # a held yaw error: ψ is not re-referenced by the mapping
     times = np.cumsum(np.r_[0.0, np.random.default_rng(4).uniform(0.002, 0.008, 60)])
     for t in times:
         out, ref = ctl.update(t, level, Z8, chi_d, Z8, Z8), printed.update(t, level, Z8, chi_d, Z8, Z8)
         assert not out.diagnostics["saturated"]
-    s_yaw = PHI[5] * 0.05
+    s_yaw = PHI[Chi.YAW] * 0.05
     integral = out.diagnostics["attitude_integral_nm"]
     assert integral[2] == pytest.approx(-k_i[2] * s_yaw * times[-1], rel=1e-9)
-    np.testing.assert_allclose(out.tau[5] - ref.tau[5], integral[2], rtol=1e-12)
+    np.testing.assert_allclose(out.tau[Chi.YAW] - ref.tau[Chi.YAW], integral[2], rtol=1e-12)
     # the clamp, and a reset clears the integral
     for t in times[-1] + 0.03 * np.arange(1, 3000):  # 90 s: K_I s t passes the clamp
         out = ctl.update(t, level, Z8, chi_d, Z8, Z8)

@@ -131,28 +131,28 @@ def test_euler_torque_mapping_preserves_power():
 def test_attitude_setpoint_uses_the_hover_calibration():
     ctl = CFG.control
     hover_n = ctl.nominal_mass_kg * frames.GRAVITY_M_S2
-    sp = to_attitude_setpoint(_output(hover_n, rpy=(0.1, -0.2, 0.5)), CFG)
+    sp = to_attitude_setpoint(_output(hover_n, rpy=(0.1, -0.2, 0.5)), CFG.control)
     assert sp.thrust_norm == pytest.approx(ctl.hover_thrust_norm)
     np.testing.assert_allclose(sp.q_wxyz, frames.euler_zyx_to_quat(np.array([0.1, -0.2, 0.5])))
     assert sp.t_s == 1.5
-    assert to_attitude_setpoint(_output(10 * hover_n), CFG).thrust_norm == 1.0
+    assert to_attitude_setpoint(_output(10 * hover_n), CFG.control).thrust_norm == 1.0
 
 
 def test_actuator_setpoint_normalises_what_the_mixer_delivers():
-    sp = to_actuator_setpoint(_output(32.0, torque=(1.3, -0.65, 0.06)), CFG)
+    sp = to_actuator_setpoint(_output(32.0, torque=(1.3, -0.65, 0.06)), CFG.rotors, CFG.control)
     np.testing.assert_allclose(sp.torque_norm_flu, [0.1, -0.05, 0.05])
     assert sp.thrust_norm == pytest.approx(0.4)
-    sat = to_actuator_setpoint(_output(30.0, torque=(2.0, -1.0, 1.0)), CFG)
+    sat = to_actuator_setpoint(_output(30.0, torque=(2.0, -1.0, 1.0)), CFG.rotors, CFG.control)
     assert abs(sat.torque_norm_flu[2]) < 1.0 / 1.2  # the yaw the rotors could not give is not sent
 
 
 def test_joint_commands_current_and_position_modes():
     kt, limit = CFG.joints.torque_constant_nm_per_a, CFG.joints.current_limit_a
-    cmd = to_joint_command(_output(28.0, joint=(0.65, -9.0)), np.zeros(8), CFG)
+    cmd = to_joint_command(_output(28.0, joint=(0.65, -9.0)), np.zeros(8), CFG.joints)
     assert cmd.mode is JointMode.CURRENT
     np.testing.assert_allclose(cmd.goal_current_a, [0.65 / kt, -limit])
     position_cfg = with_changes(CFG, joints=with_changes(CFG.joints, mode="position"))
     chi_d = np.array([0, 0, 1, 0, 0, 0, 2.5, 0.7])
-    cmd = to_joint_command(_output(28.0), chi_d, position_cfg)
+    cmd = to_joint_command(_output(28.0), chi_d, position_cfg.joints)
     assert cmd.mode is JointMode.POSITION and cmd.goal_current_a is None
     np.testing.assert_allclose(cmd.goal_alpha_rad, [CFG.joints.alpha1_limits_rad[1], 0.7])

@@ -11,6 +11,7 @@ from companion.config import load_vehicle, with_changes
 from companion.core.control import make_controller
 from companion.core.control.adaptive import gain_scale
 from companion.model import ModelParams, UamModel
+from companion.types import Chi
 
 _SHIPPED = load_vehicle()
 # These tests pin the law as printed (N and N·m, departure 3 off) with the law's joint torques sent
@@ -40,16 +41,16 @@ def _inertial(chi, qr_ddot):
     """M̂ q̈r with the roll/pitch part of q̈r on the roll/pitch rows only (asmc.py)."""
     mass = NOMINAL.mass_matrix(chi)
     others = qr_ddot.copy()
-    others[3:5] = 0.0
+    others[Chi.ROLL_PITCH] = 0.0
     out = mass @ others
-    out[3:5] += mass[3:5, 3:5] @ qr_ddot[3:5]
+    out[Chi.ROLL_PITCH] += mass[Chi.ROLL_PITCH, Chi.ROLL_PITCH] @ qr_ddot[Chi.ROLL_PITCH]
     return out
 
 
 def _first_step_reference():
     """The torque-mode reference of the first step: roll/pitch start at the measured attitude."""
     ref, dref, ddref = CHI_D.copy(), DCHI_D.copy(), DDCHI_D.copy()
-    ref[3:5], dref[3:5], ddref[3:5] = CHI[3:5], 0.0, 0.0
+    ref[Chi.ROLL_PITCH], dref[Chi.ROLL_PITCH], ddref[Chi.ROLL_PITCH] = CHI[Chi.ROLL_PITCH], 0.0, 0.0
     return ref, dref, ddref
 
 
@@ -62,7 +63,7 @@ def test_variant_a_is_certainty_equivalence_plus_per_axis_switching():
     expected = (_inertial(CHI, qr_ddot) + NOMINAL.coriolis(CHI, DCHI) @ qr_dot + NOMINAL.gravity(CHI)
                 - LAM * s - 0.1 * np.clip(s / EPS, -1, 1))
     np.testing.assert_allclose(out.tau, expected, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(out.force_world_n, expected[0:3], rtol=1e-12)  # ĝ holds the weight: no feed-forward
+    np.testing.assert_allclose(out.force_world_n, expected[Chi.POS], rtol=1e-12)  # ĝ holds the weight: no feed-forward
 
 
 def test_variant_b_uses_the_inertia_only_and_the_papers_adaptation():
@@ -74,13 +75,13 @@ def test_variant_b_uses_the_inertia_only_and_the_papers_adaptation():
     rho = 0.1 * (1 + xi + xi ** 2)
     expected = _inertial(CHI, ddref - PHI * de) - LAM * s - rho * np.clip(s / EPS, -1, 1)
     np.testing.assert_allclose(out.tau, expected, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(out.force_world_n, expected[0:3] + [0, 0, CFG.control.nominal_mass_kg * G], rtol=1e-12)
+    np.testing.assert_allclose(out.force_world_n, expected[Chi.POS] + [0, 0, CFG.control.nominal_mass_kg * G], rtol=1e-12)
     assert out.diagnostics["rho"] == pytest.approx(rho)
 
 
 def test_on_the_reference_variant_a_is_the_exact_inverse_dynamics():
     chi, dchi, ddchi_d = CHI.copy(), DCHI.copy(), DDCHI_D.copy()
-    dchi[3:5] = ddchi_d[3:5] = 0.0  # the first step's roll/pitch reference: measured, at rest
+    dchi[Chi.ROLL_PITCH] = ddchi_d[Chi.ROLL_PITCH] = 0.0  # the first step's roll/pitch reference: measured, at rest
     out = make_controller("asmc", cfg_with(variant="model")).update(0.0, chi, dchi, chi, dchi, ddchi_d)
     np.testing.assert_allclose(NOMINAL.forward_dynamics(chi, dchi, out.tau), ddchi_d, atol=1e-9)
 
@@ -91,10 +92,10 @@ def test_the_nominal_model_leaves_the_payload_out():
     np.testing.assert_array_equal(ctl.model.mass_matrix(chi), NOMINAL.mass_matrix(chi))
     payload = CFG.payload.mass_kg
     d_mass = WITH_PAYLOAD.mass_matrix(chi) - ctl.model.mass_matrix(chi)
-    np.testing.assert_allclose(d_mass[0:3, 0:3], payload * np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(d_mass[Chi.POS, Chi.POS], payload * np.eye(3), atol=1e-12)
     d_gravity = WITH_PAYLOAD.gravity(chi) - ctl.model.gravity(chi)
-    assert d_gravity[2] == pytest.approx(payload * G)
-    assert abs(d_gravity[7]) > 0.1  # the payload's weight on the elbow is unknown to the ASMC
+    assert d_gravity[Chi.Z] == pytest.approx(payload * G)
+    assert abs(d_gravity[Chi.ALPHA2]) > 0.1  # the payload's weight on the elbow is unknown to the ASMC
 
 
 def test_per_axis_gains_adapt_only_on_the_axes_the_law_runs_on():
@@ -103,10 +104,10 @@ def test_per_axis_gains_adapt_only_on_the_axes_the_law_runs_on():
         ctl.update(0.005 * k, CHI, DCHI, CHI_D, DCHI_D, np.zeros(8))
     gamma, sigma = np.array(CFG.control.asmc.gamma), np.array(CFG.control.asmc.sigma)
     s = (DCHI - DCHI_D) + PHI * (CHI - CHI_D)
-    dofs = [0, 1, 2, 5, 6, 7]
+    dofs = [Chi.X, Chi.Y, Chi.Z, Chi.YAW, Chi.ALPHA1, Chi.ALPHA2]
     steady = gamma[dofs] * np.abs(s[dofs]) / sigma[dofs]
     np.testing.assert_allclose(ctl.k_hat[dofs], steady + (0.1 - steady) * np.exp(-sigma[dofs] * 1.0), rtol=1e-12)
-    np.testing.assert_allclose(ctl.k_hat[3:5], 0.1 * np.exp(-sigma[3:5] * 1.0), rtol=1e-12)  # leak only
+    np.testing.assert_allclose(ctl.k_hat[Chi.ROLL_PITCH], 0.1 * np.exp(-sigma[Chi.ROLL_PITCH] * 1.0), rtol=1e-12)  # leak only
 
 
 def test_batch_steps_like_independent_controllers():
@@ -152,7 +153,7 @@ def test_the_gain_rule_per_axis_scales_the_asmcs_k_as_the_papers_lambda():
     ref, dref, _ = _first_step_reference()
     s = (DCHI - dref) + PHI * (CHI - ref)
     d = gain_scale(cfg.control.adaptive, NOMINAL)
-    np.testing.assert_array_equal(d[3:6], 1.0)  # the attitude rows as printed
+    np.testing.assert_array_equal(d[Chi.RPY], 1.0)  # the attitude rows as printed
     np.testing.assert_allclose(stiff.tau - base.tau, -d * LAM * s, rtol=1e-9, atol=1e-12)
 
 
@@ -163,8 +164,8 @@ def test_in_torque_mode_the_attitude_rows_get_the_same_load_departures_as_the_pa
         plain = make_controller("asmc", per_axis(variant, moment_feedforward=False, attitude_integrator=False))
         loaded = make_controller("asmc", per_axis(variant))
         first = loaded.update(0.0, CHI, DCHI, CHI_D, DCHI_D, DDCHI_D).tau - plain.update(0.0, CHI, DCHI, CHI_D, DCHI_D, DDCHI_D).tau
-        fed = NOMINAL.gravity(CHI)[3:6] if variant == "inertia" else np.zeros(3)
-        np.testing.assert_allclose(first[3:6], fed, atol=1e-12)
-        np.testing.assert_array_equal(first[[0, 1, 2, 6, 7]], 0.0)
+        fed = NOMINAL.gravity(CHI)[Chi.RPY] if variant == "inertia" else np.zeros(3)
+        np.testing.assert_allclose(first[Chi.RPY], fed, atol=1e-12)
+        np.testing.assert_array_equal(first[[Chi.X, Chi.Y, Chi.Z, Chi.ALPHA1, Chi.ALPHA2]], 0.0)
         later = loaded.update(0.005, CHI, DCHI, CHI_D, DCHI_D, DDCHI_D)
         assert np.all(later.diagnostics["attitude_integral_nm"] != 0.0)

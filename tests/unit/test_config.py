@@ -5,7 +5,7 @@ import re
 
 import pytest
 
-from companion.config import EstimatorConfig, load_vehicle, parse_vehicle, vehicle_path, with_changes
+from companion.config import EstimatorConfig, LandingConfig, load_vehicle, parse_vehicle, vehicle_path, with_changes
 from companion.errors import ConfigError
 
 
@@ -17,6 +17,7 @@ def test_shipped_vehicle_loads_with_the_papers_gains():
     assert cfg.total_mass_kg == pytest.approx(2.89)
     assert cfg.payload.mass_kg == 0.2
     assert cfg.estimator == EstimatorConfig()  # the file's [estimator] is the estimator's default tuning
+    assert cfg.landing == LandingConfig()
 
 
 def test_every_number_in_the_shipped_file_says_where_it_comes_from():

@@ -11,7 +11,7 @@ from companion import frames
 from companion.config import EstimatorConfig, MocapSensorConfig, SafetyConfig
 from companion.core.estimation import PoseVerdict, StateEstimator, gate_distance_sq, is_pose, reachable
 from companion.frames import rotation_vector
-from companion.types import ImuSample, PoseSample
+from companion.types import Chi, ImuSample, PoseSample
 
 SAFETY = SafetyConfig()
 MOCAP = MocapSensorConfig()
@@ -61,7 +61,7 @@ def flown(trajectory, t_end_s, corrupt=untouched, dropped=lambda k: False, stall
         if sum(estimator.stats.verdicts.values()) > judged:
             verdicts[newest.frame_number] = estimator.stats.last_verdict
         if est is not None:
-            rows.append((t, *est.chi[:3], *pos, est.pose_age_s))
+            rows.append((t, *est.chi[Chi.POS], *pos, est.pose_age_s))
     rows = np.array(rows)
     return estimator, rows[:, 0], rows[:, 1:4], rows[:, 4:7], rows[:, 7], verdicts
 

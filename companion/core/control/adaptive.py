@@ -157,17 +157,18 @@ import numpy as np
 from companion.config import AdaptiveGains, RotorConfig
 from companion.frames import GRAVITY_M_S2, body_z_axis_from_euler, euler_torque_to_body_torque
 from companion.model import ModelParams, UamModel
+from companion.types import Chi
 from companion.core.control.timing import StepTimer
 from companion.core.control.allocation import ActuatorLimits, ControlOutput, attitude_from_force, broadcast_copy, limit_tilt, rotor_geometry
 
 _POWERS = np.arange(3.0)  # ‖ξ‖^i, i = 0, 1, 2
 TORQUE_DOFS = np.arange(8)
-ATTITUDE_MODE_DOFS = np.array([0, 1, 2, 5, 6, 7])  # x, y, z, ψ, α1, α2: the autopilot closes φ, θ
+ATTITUDE_MODE_DOFS = np.array([Chi.X, Chi.Y, Chi.Z, Chi.YAW, Chi.ALPHA1, Chi.ALPHA2])  # the autopilot closes φ, θ
 
 
 # The configuration D is taken at: hover, level, the arm in the swoop posture (mid-range) [ASM].
 _SCALE_POSE_ALPHA_RAD = (0.0, np.pi / 2)
-BASE_ATTITUDE_DOFS = slice(3, 6)  # φ, θ, ψ: the rows the rotors' torques act on
+BASE_ATTITUDE_DOFS = Chi.RPY  # φ, θ, ψ: the rows the rotors' torques act on
 
 
 def gain_scale(gains: AdaptiveGains, nominal: UamModel) -> np.ndarray:
@@ -330,15 +331,15 @@ class SlidingLawController(abc.ABC):
         ref, dref, ddref = broadcast_copy(chi_d, shape), broadcast_copy(dchi_d, shape), broadcast_copy(ddchi_d, shape)
         if self._map_attitude:
             if first:
-                self._ref_filter.start(chi[..., 3:5])
+                self._ref_filter.start(chi[..., Chi.ROLL_PITCH])
             else:
                 self._ref_filter.advance(dt)
-            ref[..., 3:5] = self._ref_filter.value
-            dref[..., 3:5] = self._ref_filter.rate
-            ddref[..., 3:5] = 0.0
+            ref[..., Chi.ROLL_PITCH] = self._ref_filter.value
+            dref[..., Chi.ROLL_PITCH] = self._ref_filter.rate
+            ddref[..., Chi.ROLL_PITCH] = 0.0
 
         e = chi - ref
-        e[..., 3:6] = (e[..., 3:6] + np.pi) % (2.0 * np.pi) - np.pi
+        e[..., Chi.RPY] = (e[..., Chi.RPY] + np.pi) % (2.0 * np.pi) - np.pi
         de = dchi - dref
         s = de + self._phi * e
         tau, diagnostics = self._law(dt, e, de, s, chi, dchi, ref, dref, ddref)
@@ -347,29 +348,29 @@ class SlidingLawController(abc.ABC):
             tau[..., BASE_ATTITUDE_DOFS] += load.torque(dt, chi, s[..., BASE_ATTITUDE_DOFS], self._saturated)
             diagnostics["attitude_integral_nm"] = load.integral_nm
 
-        force, tilt_limited = limit_tilt(tau[..., 0:3] + self._weight_n, self._limits.max_tilt_rad)
-        rpy = chi[..., 3:6]
+        force, tilt_limited = limit_tilt(tau[..., Chi.POS] + self._weight_n, self._limits.max_tilt_rad)
+        rpy = chi[..., Chi.RPY]
         thrust = np.maximum((force * body_z_axis_from_euler(rpy)).sum(axis=-1), 0.0)
         if self._map_attitude:
-            mapped = attitude_from_force(force, ref[..., 5])
+            mapped = attitude_from_force(force, ref[..., Chi.YAW])
             self._ref_filter.input = mapped
         else:
-            mapped = ref[..., 3:5]
+            mapped = ref[..., Chi.ROLL_PITCH]
         if self.torque_mode:
-            torque_body = euler_torque_to_body_torque(rpy, tau[..., 3:6])
-            roll_pitch = ref[..., 3:5]  # what the attitude DOFs tracked this step
+            torque_body = euler_torque_to_body_torque(rpy, tau[..., Chi.RPY])
+            roll_pitch = ref[..., Chi.ROLL_PITCH]  # what the attitude DOFs tracked this step
         else:
             torque_body = np.zeros(self.batch_shape + (3,))
             roll_pitch = mapped  # sent now: the autopilot's own loop tracks it
-        joint_torque = tau[..., 6:8]
+        joint_torque = tau[..., Chi.ALPHA]
         self._saturated = self._limits.saturated(thrust, torque_body, joint_torque) | tilt_limited
 
         diagnostics["saturated"] = self._saturated
         return ControlOutput(
             force_world_n=force,
             thrust_n=thrust,
-            rpy_des_rad=np.concatenate([roll_pitch, ref[..., 5:6]], axis=-1),
-            rpy_rate_des_rad_s=dref[..., 3:6],
+            rpy_des_rad=np.concatenate([roll_pitch, ref[..., Chi.YAW:Chi.YAW + 1]], axis=-1),
+            rpy_rate_des_rad_s=dref[..., Chi.RPY],
             torque_body_flu_nm=torque_body,
             joint_torque_nm=joint_torque,
             tau=tau,

@@ -43,9 +43,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.config import ControlConfig, JointsConfig, RotorConfig, VehicleConfig
+from companion.config import ControlConfig, JointsConfig, RotorConfig
 from companion.frames import GRAVITY_M_S2, euler_zyx_to_quat, stack_components
-from companion.types import ActuatorSetpoint, AttitudeSetpoint, JointCommand, JointMode
+from companion.types import ActuatorSetpoint, AttitudeSetpoint, Chi, JointCommand, JointMode
 
 # Rotor layout in units of a = L/√2 (FLU), and the sign of each rotor's yaw reaction torque.
 _ROTOR_X = np.array([1.0, -1.0, 1.0, -1.0])
@@ -249,38 +249,38 @@ def _scalar_or_array(x: np.ndarray) -> float | np.ndarray:
     return float(x) if np.ndim(x) == 0 else x
 
 
-def to_attitude_setpoint(out: ControlOutput, cfg: VehicleConfig, hover_thrust_norm=None) -> AttitudeSetpoint:
+def to_attitude_setpoint(out: ControlOutput, control: ControlConfig, hover_thrust_norm=None) -> AttitudeSetpoint:
     """Attitude mode: q_d from (φd, θd, ψd), thrust 0..1 through the hover-thrust calibration
     ``thrust_norm = h · u1 / (m̂ g)``, h the configured ``hover_thrust_norm`` or, given, the
     in-flight estimate (companion/core/control/hover_thrust.py)."""
-    hover = cfg.control.hover_thrust_norm if hover_thrust_norm is None else hover_thrust_norm
-    per_n = hover / (cfg.control.nominal_mass_kg * GRAVITY_M_S2)
+    hover = control.hover_thrust_norm if hover_thrust_norm is None else hover_thrust_norm
+    per_n = hover / (control.nominal_mass_kg * GRAVITY_M_S2)
     thrust = np.clip(np.asarray(out.thrust_n) * per_n, 0.0, 1.0)
     return AttitudeSetpoint(euler_zyx_to_quat(out.rpy_des_rad), _scalar_or_array(thrust), out.t_s)
 
 
-def to_actuator_setpoint(out: ControlOutput, cfg: VehicleConfig, hover_thrust_norm=None) -> ActuatorSetpoint:
+def to_actuator_setpoint(out: ControlOutput, rotors: RotorConfig, control: ControlConfig,
+                         hover_thrust_norm=None) -> ActuatorSetpoint:
     """Torque mode: normalised controls (module docstring) of what the mixer can deliver, so
     that a saturated demand arrives at the autopilot already desaturated with roll/pitch first.
     An in-flight hover-thrust estimate, given, scales the collective by its ratio to the
     configured ``hover_thrust_norm``."""
-    geo = rotor_geometry(cfg.rotors)
-    thrust_n, torque = geo.wrench(mix_x(out.thrust_n, out.torque_body_flu_nm, cfg.rotors))
+    geo = rotor_geometry(rotors)
+    thrust_n, torque = geo.wrench(mix_x(out.thrust_n, out.torque_body_flu_nm, rotors))
     torque_norm = np.clip(torque / geo.torque_full_scale_nm, -1.0, 1.0)
-    calibration = 1.0 if hover_thrust_norm is None else np.asarray(hover_thrust_norm) / cfg.control.hover_thrust_norm
+    calibration = 1.0 if hover_thrust_norm is None else np.asarray(hover_thrust_norm) / control.hover_thrust_norm
     thrust_norm = np.clip(thrust_n / geo.thrust_full_scale_n * calibration, 0.0, 1.0)
     return ActuatorSetpoint(torque_norm, _scalar_or_array(thrust_norm), out.t_s)
 
 
-def to_joint_command(out: ControlOutput, chi_d: np.ndarray, cfg: VehicleConfig) -> JointCommand:
+def to_joint_command(out: ControlOutput, chi_d: np.ndarray, joints: JointsConfig) -> JointCommand:
     """XM430 goals. Current mode: Goal Current = τ / Kt (DER: stall torque ÷ stall current),
     clipped to ±current limit. Position mode: the reference joint angles, clipped to the joint
     limits (the servo's own position loop then holds them)."""
-    joints = cfg.joints
     if joints.mode == "current":
         current = np.clip(np.asarray(out.joint_torque_nm) / joints.torque_constant_nm_per_a,
                           -joints.current_limit_a, joints.current_limit_a)
         return JointCommand(JointMode.CURRENT, goal_current_a=current)
     lo = np.array([joints.alpha1_limits_rad[0], joints.alpha2_limits_rad[0]])
     hi = np.array([joints.alpha1_limits_rad[1], joints.alpha2_limits_rad[1]])
-    return JointCommand(JointMode.POSITION, goal_alpha_rad=np.clip(np.asarray(chi_d)[..., 6:8], lo, hi))
+    return JointCommand(JointMode.POSITION, goal_alpha_rad=np.clip(np.asarray(chi_d)[..., Chi.ALPHA], lo, hi))

@@ -55,6 +55,7 @@ import numpy as np
 
 from companion.config import AdaptiveGains, AsmcGains
 from companion.model import ModelParams
+from companion.types import Chi
 from companion.core.control.adaptive import LeakyGain, PaperAdaptation, SlidingLawController
 from companion.core.control.allocation import ActuatorLimits
 
@@ -89,18 +90,18 @@ class AsmcController(SlidingLawController):
     def _inertial_term(self, chi, qr_ddot):
         """M̂ q̈r, with the roll/pitch part of q̈r acting on the roll/pitch rows only."""
         mass = self.model.mass_matrix(chi)
-        attitude_accel = qr_ddot[..., 3:5].copy()
-        qr_ddot[..., 3:5] = 0.0
+        attitude_accel = qr_ddot[..., Chi.ROLL_PITCH].copy()
+        qr_ddot[..., Chi.ROLL_PITCH] = 0.0
         inertial = _matvec(mass, qr_ddot)
         if self.torque_mode:
-            inertial[..., 3:5] += _matvec(mass[..., 3:5, 3:5], attitude_accel)
+            inertial[..., Chi.ROLL_PITCH] += _matvec(mass[..., Chi.ROLL_PITCH, Chi.ROLL_PITCH], attitude_accel)
         return inertial
 
     def _law(self, dt_s, e, de, s, chi, dchi, ref, dref, ddref):
         qr_dot = dref - self._phi * e
         qr_ddot = ddref - self._phi * de
         if not self.torque_mode:  # the autopilot owns roll/pitch: take them as they are measured
-            qr_dot[..., 3:5] = dchi[..., 3:5]
+            qr_dot[..., Chi.ROLL_PITCH] = dchi[..., Chi.ROLL_PITCH]
         sat = np.clip(s * self._inv_epsilon, -1.0, 1.0)
         model_tau = self._inertial_term(chi, qr_ddot)
         if self.variant == "model":

@@ -37,6 +37,7 @@ import numpy as np
 from companion.config import PidGains
 from companion.frames import (GRAVITY_M_S2, body_torque_to_euler_torque, body_z_axis_from_euler, euler_rate_matrix,
                       euler_zyx_to_quat, quat_conjugate, quat_multiply)
+from companion.types import Chi
 from companion.core.control.timing import StepTimer
 from companion.core.control.allocation import ActuatorLimits, ControlOutput, attitude_from_force, broadcast_copy, limit_tilt, rotor_geometry
 
@@ -162,16 +163,16 @@ class PidController:
         dt = self._timer.elapsed(float(t_s))
         chi, dchi = np.asarray(chi, dtype=float), np.asarray(dchi, dtype=float)
         chi_d, dchi_d, ddchi_d = (broadcast_copy(a, chi.shape) for a in (chi_d, dchi_d, ddchi_d))
-        acc = self.cascade.update(dt, chi_d[..., 0:3], dchi_d[..., 0:3], ddchi_d[..., 0:3],
-                                  chi[..., 0:3], dchi[..., 0:3], self._saturated)
+        acc = self.cascade.update(dt, chi_d[..., Chi.POS], dchi_d[..., Chi.POS], ddchi_d[..., Chi.POS],
+                                  chi[..., Chi.POS], dchi[..., Chi.POS], self._saturated)
         force, tilt_limited = limit_tilt(self._mass_kg * (acc + GRAVITY_M_S2 * E3), self._limits.max_tilt_rad)
-        rpy = chi[..., 3:6]
+        rpy = chi[..., Chi.RPY]
         thrust = np.maximum(np.sum(force * body_z_axis_from_euler(rpy), axis=-1), 0.0)
-        rpy_des = np.concatenate([attitude_from_force(force, chi_d[..., 5]), chi_d[..., 5:6]], axis=-1)
-        joint_torque = (-self._joint_p * (chi[..., 6:8] - chi_d[..., 6:8])
-                        - self._joint_d * (dchi[..., 6:8] - dchi_d[..., 6:8]))
+        rpy_des = np.concatenate([attitude_from_force(force, chi_d[..., Chi.YAW]), chi_d[..., Chi.YAW:Chi.YAW + 1]], axis=-1)
+        joint_torque = (-self._joint_p * (chi[..., Chi.ALPHA] - chi_d[..., Chi.ALPHA])
+                        - self._joint_d * (dchi[..., Chi.ALPHA] - dchi_d[..., Chi.ALPHA]))
         if self.torque_mode:
-            omega = np.einsum("...ij,...j->...i", euler_rate_matrix(rpy), dchi[..., 3:6])
+            omega = np.einsum("...ij,...j->...i", euler_rate_matrix(rpy), dchi[..., Chi.RPY])
             rate_sp = attitude_rate_setpoint(euler_zyx_to_quat(rpy), euler_zyx_to_quat(rpy_des))
             torque_body = self.rates.update(dt, rate_sp, omega, self._saturated) * self._torque_full_scale
         else:
@@ -180,7 +181,7 @@ class PidController:
         tau = np.concatenate([force, body_torque_to_euler_torque(rpy, torque_body), joint_torque], axis=-1)
         return ControlOutput(
             force_world_n=force, thrust_n=thrust, rpy_des_rad=rpy_des,
-            rpy_rate_des_rad_s=np.concatenate([np.zeros(self.batch_shape + (2,)), dchi_d[..., 5:6]], axis=-1),
+            rpy_rate_des_rad_s=np.concatenate([np.zeros(self.batch_shape + (2,)), dchi_d[..., Chi.YAW:Chi.YAW + 1]], axis=-1),
             torque_body_flu_nm=torque_body, joint_torque_nm=joint_torque, tau=tau,
             diagnostics={"saturated": self._saturated, "vel_integral": self.cascade.integral},
             t_s=float(t_s),
