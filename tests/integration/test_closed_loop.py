@@ -45,7 +45,7 @@ TAKEOFF_ALPHA = (0.0, np.radians(110.0))  # SRC: scenario 1
 ARM_DOWN = (0.0, 0.0)
 ATTITUDE_DOFS = [Chi.X, Chi.Y, Chi.Z, Chi.YAW, Chi.ALPHA1, Chi.ALPHA2]
 # PX4's HOLD, on an estimate that aligned its tilt from one IMU sample in the air (≈ 5° off through
-# the IMU's turn-on bias), swings the vehicle by up to 15 cm and is within 5 mm after 7.5 s
+# the IMU's turn-on bias), swings the vehicle by up to 9 cm and is within 5 mm after 7.5 s
 # (measured): tests that need the take-over to begin at the reference wait that long
 RECENTRED_S = 8.0
 
@@ -170,7 +170,7 @@ def start_pose(alpha=TAKEOFF_ALPHA, z=1.0):
 # --- hover, step, modes ----------------------------------------------------------------------------
 
 def test_hover_holds_position_under_mocap_noise():
-    # three seconds of HOLD first: the autopilot's own loop needs that to re-centre after start-up
+    # PX4's HOLD first, until it has re-centred after the start-up (RECENTRED_S)
     flight = fly(vehicle(), "adaptive", 6.0, hold(start_pose()), settle_s=RECENTRED_S)
     err = np.linalg.norm(flight.chi[:, 0:3] - flight.chi_d[:, 0:3], axis=-1)
     assert err[0] < 0.005
@@ -184,8 +184,8 @@ def test_step_in_x_is_tracked_with_bounded_overshoot():
     flight = fly(vehicle(), "adaptive", 10.0, hold(goal), settle_s=RECENTRED_S)
     x = flight.chi[:, 0]
     overshoot = (x.max() - 0.5) / 0.5
-    assert 0.1 < overshoot < 0.35  # the paper's Φx = 1, Λx = 2: an underdamped ≈ 0.8 rad/s loop (measured 28 %)
-    assert abs(x[-1] - 0.5) < 0.02  # after 10 s (measured 1 mm)
+    assert 0.1 < overshoot < 0.35  # the paper's Φx = 1, Λx = 2: an underdamped ≈ 0.8 rad/s loop (measured 26 %)
+    assert abs(x[-1] - 0.5) < 0.02  # after 10 s (measured 0.1 mm)
     assert np.abs(flight.chi[:, 2] - 1.0).max() < 0.01  # altitude held through the move
     assert np.abs(flight.chi[:, 1]).max() < 0.01
 
@@ -198,8 +198,10 @@ def test_attitude_and_torque_modes_both_fly(name, mode):
     goal = start_pose(ARM_DOWN) + [0.5, 0, 0, 0, 0, 0, 0, 0]
     flight = fly(vehicle(mode), name, 8.0, hold(goal), scene=scene)
     x = flight.chi[:, 0]
-    assert abs(x[-1] - 0.5) < 0.05  # after 8 s (measured: adaptive 3–4 cm, ASMC ≤ 1 cm, PID 2 mm)
-    assert x.max() < 0.5 * 1.35  # (measured overshoot: adaptive 24–27 %, PID 13 %, ASMC 2 %)
+    # after 8 s (measured: adaptive 3 cm attitude, 2 cm torque; ASMC 1 mm attitude, 3 cm torque; PID 1–2 mm)
+    assert abs(x[-1] - 0.5) < 0.05
+    # (measured overshoot: adaptive 26 % attitude, 33 % torque; PID 13–14 %; ASMC none attitude, 9 % torque)
+    assert x.max() < 0.5 * 1.35
     assert np.abs(flight.chi[:, 2] - 1.0).max() < 0.01
     assert np.abs(flight.chi[:, 3:5]).max() < np.radians(6.0)
     if mode == "torque":
@@ -208,10 +210,11 @@ def test_attitude_and_torque_modes_both_fly(name, mode):
 
 def test_torque_mode_pays_the_arms_gravity_moment_with_a_static_pitch_error():
     """With the arm folded back (take-off pose) its weight pitches the base with g_θ ≈ 0.34 N·m.
-    The printed law has no integral action and ρ stays small, so the pitch channel supplies that
-    torque only through a standing sliding error, s_θ ≈ −g_θ/Λθ; the thrust axis then sits off
-    the desired one and the position settles away from its reference. Attitude mode does not
-    have this: the autopilot's rate integrator carries the moment."""
+    The printed law has no integral action, so the pitch channel supplies that torque only through
+    a standing sliding error (its robust term ρ s/√(s²+δ) shares it with Λθ s: measured ρ 0.15–2.4 N,
+    s_θ −0.10 to −0.20); the thrust axis then sits off the desired one and the vehicle is carried
+    away from its reference (measured 0.9–1.2 m over 6–8 s, still swinging). Attitude mode does
+    not have this: the autopilot's rate integrator carries the moment."""
     cfg = vehicle("torque")
     # the stand-off grows past the failsafe's tracking limit: that would land it, this test watches it
     cfg = with_changes(cfg, safety=with_changes(cfg.safety, max_position_error_m=5.0))
@@ -220,7 +223,7 @@ def test_torque_mode_pays_the_arms_gravity_moment_with_a_static_pitch_error():
     assert g_theta == pytest.approx(0.34, abs=0.02)
     late = flight.t_s > 6.0
     assert flight.tau[late, 4].mean() == pytest.approx(g_theta, rel=0.15)  # the law's pitch torque carries it
-    assert np.abs(flight.chi[late, 0]).min() > 0.3  # and the vehicle stands off by tens of centimetres
+    assert np.abs(flight.chi[late, 0]).min() > 0.3  # and the vehicle stands off (measured 0.9–1.2 m)
 
 
 def test_current_mode_needs_a_faster_loop_than_200_hz():
@@ -296,11 +299,11 @@ def test_adaptive_estimates_stay_bounded_over_a_long_run_with_disturbances():
     k_hat = np.column_stack([flight.diagnostics[f"k_hat{i}"] for i in range(3)])
     middle, last = (flight.t_s > 8) & (flight.t_s <= 16), flight.t_s > 16
     assert np.all(k_hat > 0.0)
-    assert np.all(k_hat[flight.t_s > 8].max(axis=0) < [0.35, 0.08, 0.05])  # (measured 0.28, 0.056, 0.029)
-    # no drift: the last third's mean K̂ within 15 % of the second third's (measured +2 %, +5 %,
-    # +9 %; the windows' peaks differ by up to 22 % with the gusts, so the means are compared)
+    assert np.all(k_hat[flight.t_s > 8].max(axis=0) < [0.35, 0.08, 0.05])  # (measured 0.21, 0.031, 0.012)
+    # no drift: the last third's mean K̂ within 15 % of the second third's (measured −5 %, −8 %,
+    # −10 %; the windows' peaks differ by up to 12 % with the gusts, so the means are compared)
     assert np.all(k_hat[last].mean(axis=0) < 1.15 * k_hat[middle].mean(axis=0))
-    assert flight.diagnostics["s_norm"][flight.t_s > 8].max() < 0.7  # (measured 0.59)
+    assert flight.diagnostics["s_norm"][flight.t_s > 8].max() < 0.7  # (measured 0.43)
     # the circle's 0.785 rad/s is at the printed gains' bandwidth: the error is large but bounded
     assert np.linalg.norm(flight.chi[last, 0:3] - flight.chi_d[last, 0:3], axis=-1).max() < 0.55
 
@@ -311,8 +314,8 @@ def test_lyapunov_function_decreases_outside_its_ultimate_bound():
     of the lumped uncertainty φ = M ṡ + C s − τ measured along this very run (the proof only needs
     ‖φ‖ ≤ K0* + K1*‖ξ‖ + K2*‖ξ‖²). The proof's rate ϱ = min(λmin(Λ), νi/2) / max(m̄/2, 1/2) and
     ζ = ½ Σ νi Ki*² give the ultimate bound B = ζ/ϱ. K̂1(0) = K̂2(0) = 20 (allowed: K̂i(0) > 0)
-    start V far outside B while the vehicle hovers in wind. (Measured: K0* = 1.08 N, ϱ = 0.69,
-    B = 1.7, V(0) = 400; 118 steps outside B, inside from t = 0.59 s.)"""
+    start V far outside B while the vehicle hovers in wind. (Measured: K0* = 1.15 N, ϱ = 0.69,
+    B = 1.9, V(0) = 400; 115 steps outside B, inside from t = 0.575 s.)"""
     gains = {"k_hat0": (0.1, 20.0, 20.0)}
     cfg = vehicle(wind=True, adaptive=gains)
     flight = fly(cfg, "adaptive", 4.0, hold(start_pose()), seed=5)
@@ -383,7 +386,7 @@ def test_payload_grasped_mid_flight_is_absorbed():
     before = flight.t_s < 2.0
     assert np.abs(ez[before]).max() < 0.02
     after = flight.t_s > t_grasp
-    assert (-ez[after]).max() < 1.25 * predicted_sag  # the transient overshoots the equilibrium (measured 1.16×)
+    assert (-ez[after]).max() < 1.25 * predicted_sag  # the transient overshoots the equilibrium (measured 1.15×)
     late = flight.t_s > 10.0
     assert -ez[late].mean() == pytest.approx(predicted_sag, rel=0.1)  # and it settles there
     assert np.ptp(ez[late]) < 0.01  # settled (measured 3 mm)
