@@ -842,13 +842,13 @@ def _blocking_companion(vehicle: str, mission_path: str, site: str, connection) 
 
     async def scenario() -> dict:
         flight = asyncio.create_task(companion.run())
-        while companion.step != "hold":
+        while companion.step_name != "hold":
             if flight.done():
                 return {"trouble": f"the flight ended before the hover: {flight.exception() or flight.result().outcome}"}
             await asyncio.sleep(0.05)
         await asyncio.sleep(SETTLE_S)
-        if companion.step != "hold":
-            return {"trouble": f"the hover was interrupted before the block ({companion.step})"}
+        if companion.step_name != "hold":
+            return {"trouble": f"the hover was interrupted before the block ({companion.step_name})"}
         t_block = time.monotonic()
         time.sleep(BLOCK_S)  # on purpose: the event loop is stuck, every other thread runs
         with contextlib.suppress(AerograspError):
@@ -1411,7 +1411,7 @@ def _hostile_companion(vehicle: str, mission_path: str, site: str, vehicle_port:
         ports = hardware_backend(cfg, with_changes(load_site(site), mavlink=relay.url)).ports
         companion = FlightSession(cfg, mission, ports)
         task = asyncio.create_task(companion.run())
-        while companion.step != "hold":
+        while companion.step_name != "hold":
             if task.done():
                 return {"trouble": f"the flight ended before the hover: {task.exception() or task.result().outcome}"}
             await asyncio.sleep(0.05)

@@ -48,10 +48,9 @@ from companion import _uam_dynamics as gen
 from companion.config import VehicleConfig
 from companion.errors import field_error
 from companion.frames import GRAVITY_M_S2, euler_zyx_to_rotmat, euler_rate_matrix
-from companion.types import Chi
+from companion.types import N_DOF, Chi
 from companion.validation import finite_float
 
-N_DOF = 8
 BODIES = ("base", "link1", "link2")
 ANGLE_DOFS = (Chi.ROLL, Chi.PITCH, Chi.YAW, Chi.ALPHA1, Chi.ALPHA2)  # χ entries M(χ) depends on
 

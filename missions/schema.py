@@ -34,6 +34,7 @@ from __future__ import annotations
 import abc
 import math
 import tomllib
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -322,6 +323,8 @@ def _of_kind(types: Mapping[str, type], data: object, path: str, **given: Any) -
     if "kind" not in data:
         raise ConfigError(f"{path}.kind: missing (required)")
     kind = one_of(f"{path}.kind", data["kind"], types)
+    keys = [f.name for f in dataclasses.fields(types[kind]) if f.name not in given]
+    refuse_unknown_keys(f"{path}.", data, [*keys, "kind"])  # the allowed keys named with ``kind`` among them
     return build_section(types[kind], {k: v for k, v in data.items() if k != "kind"}, f"{path}.", **given)
 
 

@@ -42,6 +42,7 @@ from companion.app.wiring import Backend, open_backend
 
 PREFLIGHT_PERIOD_S = 1.0
 TRANSITION_GRACE_S = 20.0  # longest device hand-over (autopilot connect 10 s + first samples 5 s) kept alive
+HAND_OVER_POLL_S = 0.05
 KICK_DIVISOR = 4  # WATCHDOG=1 every WatchdogSec / 4 (systemd wants at least every half period)
 LOG_LINES = 500
 
@@ -63,7 +64,7 @@ class _Flight:
 
     @property
     def step(self) -> str:
-        return self.session.step if self.session is not None else "starting"
+        return self.session.step_name if self.session is not None else "starting"
 
     @property
     def events(self) -> list[tuple[float, str, dict]]:
@@ -136,8 +137,10 @@ class Daemon:
             self.notifier.ready(self._status_line())
             self._say("devices up: ready")
             await self._stopping.wait()
+            await self._hand_overs_done()
             if self.flight is not None:  # the signal handler asked it to land
                 await asyncio.shield(self.flight.task)
+            await self._hand_overs_done()
             await self._close_idle()
         finally:
             server.close()
@@ -150,6 +153,12 @@ class Daemon:
         self._say(f"daemon stopped (exit {exit_code}{': ' + str(self._fault) if self._fault else ''})")
         self.notifier.close()
         return exit_code
+
+    async def _hand_overs_done(self) -> None:
+        """Let a device hand-over under way (a backend opening, a flight starting or ending) finish,
+        so that what it opens is closed."""
+        while self._busy_since is not None:
+            await asyncio.sleep(HAND_OVER_POLL_S)
 
     def _on_signal(self, name: str) -> None:
         self._say(f"{name}: {'landing, then stopping' if self.flight else 'stopping'}")
@@ -292,6 +301,11 @@ class Daemon:
         (flight.run_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
         return summary
 
+    def _handing_over(self) -> None:
+        """No loop ticks from now until the idle monitor runs again (figures, devices reopened):
+        the watchdog's grace covers it."""
+        self._busy_since = time.monotonic()
+
     def _flying(self, flight: _Flight, session: FlightSession) -> None:
         flight.session = session
         if flight.land_request is not None:
@@ -303,7 +317,8 @@ class Daemon:
         try:
             summary = await fly_session(flight.backend, self.cfg, flight.mission, controller=self.controller,
                                         seed=self.seed, run_dir=flight.run_dir,
-                                        started=lambda session: self._flying(flight, session))
+                                        started=lambda session: self._flying(flight, session),
+                                        ended=self._handing_over)
         except AerograspError as exc:
             flew = flight.session is not None and flight.session.loop is not None
             summary = self._failed(flight, flight_failure(exc, flew=flew))
@@ -500,12 +515,11 @@ async def land_now(cfg: VehicleConfig, site: SiteConfig) -> str:
     """Have the autopilot land the vehicle, straight over the site's MAVLink link, without the
     daemon: what the service unit runs when its restarts are exhausted (a PX4 set to hold on
     offboard loss would otherwise hover until the battery is flat). Says what it found and did."""
-    from drivers.mavsdk_link import MavsdkLink
-
+    from companion.app.wiring import autopilot_link
     from companion.runtime.loop import WallClock
 
     clock = WallClock()
-    link = MavsdkLink(cfg, clock, site.mavlink)
+    link = autopilot_link(cfg, site, clock)
     await link.start(timeout_s=AUTOPILOT_TIMEOUT_S)
     try:
         t_end = clock.now_s() + LAND_TELEMETRY_WAIT_S

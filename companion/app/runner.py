@@ -19,7 +19,7 @@ from typing import Callable
 from companion import __version__
 from companion.runtime.session import FlightSession, RunResult
 from companion.config import SiteConfig, VehicleConfig, load_vehicle
-from companion.errors import ConfigError
+from companion.errors import AerograspError, ConfigError
 from companion.runtime.flightlog import FlightLog, dumps_json_safe
 from companion.app.report import (DOF_KEYS, RUN_LOG_NAME, closed_by_of, comparison_table, controller_comparison, find_logs, report_from_log,
                      report_from_logs)
@@ -64,30 +64,38 @@ def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = 
 
 
 async def _fly_with_signals(be: Backend, cfg: VehicleConfig, mission, **kwargs) -> dict:
-    """SIGINT and SIGTERM land the flight (the daemon handles its own signals)."""
+    """SIGINT and SIGTERM land the flight while it flies (the daemon handles its own signals);
+    once it has ended they stop the process as usual."""
     loop = asyncio.get_running_loop()
     sessions: list[FlightSession] = []
+    signals = (signal.SIGINT, signal.SIGTERM)
 
     def land(why: str) -> None:
         for session in sessions:
             session.request_land(why)
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    def restore() -> None:
+        for sig in signals:
+            loop.remove_signal_handler(sig)
+
+    for sig in signals:
         loop.add_signal_handler(sig, land, f"signal {signal.Signals(sig).name}")
     try:
-        return await fly_session(be, cfg, mission, started=sessions.append, **kwargs)
+        return await fly_session(be, cfg, mission, started=sessions.append, ended=restore, **kwargs)
     finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.remove_signal_handler(sig)
+        restore()
 
 
 async def fly_session(be: Backend, cfg: VehicleConfig, mission, *, controller: str, seed: int, run_dir: Path,
                       progress: Callable[[dict], None] | None = None,
-                      started: Callable[[FlightSession], None] | None = None) -> dict:
+                      started: Callable[[FlightSession], None] | None = None,
+                      ended: Callable[[], None] | None = None) -> dict:
     """Fly one :class:`FlightSession` on an open backend (``mission`` None: a takeover) and write
     its run directory — ``flight.mcap``, ``summary.json`` and the figures — as ``run``,
     ``compare`` and the daemon all do; returns the summary. ``started`` is handed the session
-    before it runs (to land it on a signal or a request)."""
+    before it runs (to land it on a signal or a request), ``ended`` is called once it has ended,
+    before the figures are drawn. A figure that cannot be drawn is noted in the summary
+    (``figures_error``); the flight and its log stand."""
     log_path = run_dir / RUN_LOG_NAME
     takeover = mission is None
     mission_id = "takeover" if takeover else mission.id
@@ -103,6 +111,8 @@ async def fly_session(be: Backend, cfg: VehicleConfig, mission, *, controller: s
         started(session)
     wall0 = time.monotonic()
     result = await session.run()
+    if ended is not None:
+        ended()
     result.grasp.update(be.grasp_truth())
     summary = summarize(result, mission=mission_id, backend=be.name, controller=controller,
                         output_mode=cfg.control.output_mode, joint_mode=cfg.joints.mode, seed=seed,
@@ -110,7 +120,11 @@ async def fly_session(be: Backend, cfg: VehicleConfig, mission, *, controller: s
     summary["takeover"] = takeover
     (run_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
     if result.t_s.size:  # a takeover of a vehicle already down logs no tick: no figure to draw
-        await asyncio.to_thread(report_from_log, log_path, run_dir)
+        try:
+            await asyncio.to_thread(report_from_log, log_path, run_dir)
+        except (AerograspError, OSError, ValueError) as exc:
+            summary["figures_error"] = f"{type(exc).__name__}: {exc}"
+            (run_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
     return summary
 
 
@@ -151,6 +165,8 @@ def _print_summary(summary: dict) -> None:
     loop = summary["loop"]
     print(f"outcome: {summary['outcome']} · {grasp} · {summary['sim_time_s']:.1f} s simulated in "
           f"{summary['wall_time_s']:.1f} s · loop {loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns")
+    if "figures_error" in summary:
+        print(f"figures not drawn: {summary['figures_error']}")
     print(f"run directory: {Path(summary['log']).parent}")
 
 

@@ -99,6 +99,13 @@ def _driver_ports(cfg: VehicleConfig, site: SiteConfig) -> Ports:
                                               clock=clock.now_s)))
 
 
+def autopilot_link(cfg: VehicleConfig, site: SiteConfig, clock):
+    """The real flight link alone, where ``site`` says the autopilot is (``aerograsp land``)."""
+    from drivers.mavsdk_link import MavsdkLink
+
+    return MavsdkLink(cfg, clock, site.mavlink)
+
+
 SERIAL_START_ATTEMPTS = 3  # ASM: a busy host can miss a status packet while a servo is configured
 
 

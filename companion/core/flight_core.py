@@ -49,6 +49,9 @@ from missions import Mission, MissionSequencer
 
 MOCAP_FORWARD_HZ = 50.0  # ODOMETRY to PX4 at 30–50 Hz [SRC: reference/mavlink-px4.md]
 MOCAP_FORWARD_SLACK_S = 0.001  # a tick up to 1 ms early still forwards (loop jitter; the link allows as much)
+# ASM: a LAND the autopilot has not taken up by then is asked again (MAVSDK's mode report lags the
+# command by up to a few hundred milliseconds; a refused or lost command must not leave it hovering)
+LAND_RETRY_S = 1.0
 
 
 class ReferenceSource(Protocol):
@@ -138,6 +141,12 @@ class MocapRelay:
         return accepted
 
 
+def takeover_requests(mode: FlightMode | None) -> tuple[AutopilotRequest, ...]:
+    """What a vehicle found armed in the air needs of its autopilot: LAND, unless it already flies
+    a landing (which nothing may interrupt)."""
+    return () if mode is FlightMode.LAND else (AutopilotRequest.LAND,)
+
+
 def hold_here(t_s: float, chi_now: np.ndarray, chi_ref: np.ndarray, step: str) -> Reference:
     """Hold the present position with the reference's heading and arm pose."""
     chi = np.asarray(chi_ref, dtype=float).copy()
@@ -146,13 +155,15 @@ def hold_here(t_s: float, chi_now: np.ndarray, chi_ref: np.ndarray, step: str) -
     return Reference(t_s=t_s, chi=chi, dchi=np.zeros(N_DOF), ddchi=np.zeros(N_DOF), step=step)
 
 
-def lane_of(out: ControlOutput, i: int) -> ControlOutput:
-    """Flight ``i`` of a batched control output."""
+def lane_of(out: ControlOutput, i: int, batch_size: int) -> ControlOutput:
+    """Flight ``i`` of a control output batched over ``batch_size`` flights (a diagnostic without
+    the batch axis is the same for every flight)."""
     return dataclasses.replace(
         out, force_world_n=out.force_world_n[i], thrust_n=out.thrust_n[i], rpy_des_rad=out.rpy_des_rad[i],
         rpy_rate_des_rad_s=out.rpy_rate_des_rad_s[i], torque_body_flu_nm=out.torque_body_flu_nm[i],
         joint_torque_nm=out.joint_torque_nm[i], tau=out.tau[i],
-        diagnostics={k: np.asarray(v)[i] if np.ndim(v) else v for k, v in out.diagnostics.items()})
+        diagnostics={k: np.asarray(v)[i] if np.shape(v)[:1] == (batch_size,) else v
+                     for k, v in out.diagnostics.items()})
 
 
 class _Flight:
@@ -170,18 +181,17 @@ class _Flight:
         self.estimate: StateEstimate | None = None
         self.reference: Reference | None = None  # this step's
         self.dt_s = 0.0  # since the previous step
-        self.first_estimate_t_s = math.nan
         self.rest_z_m = math.nan
         self.last_t_s = math.nan
         self.paused_s = 0.0
         self.still_ref: Reference | None = None
         self.land_from: tuple[np.ndarray, float, float] | None = None  # (xy, z0, t0)
         self.autopilot_landing = False
+        self.land_requested_t_s = -math.inf
         self.release: OpeningRoutine | None = None
         self.touchdown_since_s = math.nan
         self.spool_down_since_s = math.nan
         self.landing_since_s = math.nan
-        self.refusing = False
         self.thrust_z_norm = 0.0  # the vertical part of the collective the rotors deliver (departure 4)
         self.hover_thrust_imu_t_s = -math.inf  # the IMU sample departure 4 fused last
         self.track_counts = (0, 0)  # (tracks lost, re-acquired) already reported
@@ -196,13 +206,13 @@ class _Flight:
         tel = inputs.telemetry
         est = self.estimator.update(t_s, inputs.pose, tel.imu if tel is not None else None, inputs.joints)
         self.estimate = est or self.estimate
-        if est is not None and math.isnan(self.first_estimate_t_s):
-            self.first_estimate_t_s = est.t_s
         return self.relay.due(t_s, self.estimator.accepted_pose)
 
-    def state_problems(self) -> list[str]:
+    def state_problems(self, inputs: CoreInputs) -> list[str]:
+        """Why the vehicle may not arm, on the companion's side."""
         est, cfg = self.estimate, self.cfg.safety
-        problems = []
+        problems = [str(fault) for fault in (safety.device_fault(inputs.arm_fault),
+                                             safety.device_fault(inputs.spool_fault)) if fault]
         fault = safety.geofence(est.chi[Chi.POS], cfg)
         if fault:
             problems.append(f"start position outside the geofence ({fault})")
@@ -249,6 +259,10 @@ class _Flight:
             self.running = False
             return None, requests, forward
 
+        if self.autopilot_landing and tel is not None and tel.flight_mode is not FlightMode.LAND \
+                and t_s - self.land_requested_t_s >= LAND_RETRY_S:
+            self.request_land(t_s, requests, f"the autopilot is in {tel.flight_mode.value if tel.flight_mode else 'no'} "
+                                             "mode: LAND again")
         faults = self._faults(t_s, est, inputs)
         previous = self.failsafe.state
         if inputs.land_request:
@@ -286,14 +300,17 @@ class _Flight:
         self._note_thrust_sent(self.dt_s, setpoint, est)
         joint_command = to_joint_command(out, ref.chi, self.cfg.joints)
         duty, stop = self._drive_release(t_s, inputs.spool)
-        if self.landing() and self._touched_down(t_s, est):
+        return setpoint, joint_command, duty, stop
+
+    def touchdown(self, t_s: float, requests: list[AutopilotRequest]) -> None:
+        """After the tick's row: on the ground for long enough, the companion disarms."""
+        if self.landing() and self._touched_down(t_s, self.estimate):
             requests.append(AutopilotRequest.DISARM)
             self.failsafe.landed(t_s)
             self.event(t_s, "disarmed", {"by": "companion"})
             if self.sequencer is not None and not self.sequencer.finished:
                 self.note_outcome("landed before the mission ended")
             self.running = False
-        return setpoint, joint_command, duty, stop
 
     def hover_thrust_norm(self, inputs: CoreInputs) -> float | None:
         """Departure 4's estimate (None when it is off): each new IMU sample's vertical specific
@@ -328,6 +345,14 @@ class _Flight:
 
     # --- parts ------------------------------------------------------------------------------
 
+    def request_land(self, t_s: float, requests: list[AutopilotRequest], why: str) -> None:
+        """The autopilot lands the vehicle on its own estimate from now on; the law stops."""
+        self.autopilot_landing = True
+        self.land_requested_t_s = t_s
+        self.event(t_s, "autopilot land", {"why": why})
+        if AutopilotRequest.LAND not in requests:
+            requests.insert(0, AutopilotRequest.LAND)
+
     def _note_mocap_track(self, t_s: float) -> None:
         stats = self.estimator.stats
         counts = (stats.tracks_lost, stats.verdicts[PoseVerdict.REACQUIRED])
@@ -340,10 +365,6 @@ class _Flight:
         cfg = self.cfg.safety
         tel, joints = inputs.telemetry, inputs.joints
         imu = tel.imu if tel is not None else None
-        if inputs.refused and not self.refusing:  # logged when refusals begin, not every tick
-            first = inputs.refused[0]
-            self.event(t_s, "command refused", {"what": first.subject, "why": first.detail})
-        self.refusing = bool(inputs.refused)
         checks = (
             safety.device_fault(inputs.arm_fault),  # first: a lost bus is why its samples then go stale
             safety.device_fault(inputs.spool_fault),
@@ -363,9 +384,7 @@ class _Flight:
                            requests: list[AutopilotRequest]) -> Reference:
         if any(f.kind is FaultKind.POSE_LOST for f in faults) and not self.autopilot_landing:
             # without a pose the companion cannot close the loop: the autopilot lands on its own estimate
-            self.autopilot_landing = True
-            self.event(t_s, "autopilot land", {"why": "pose lost"})
-            requests.append(AutopilotRequest.LAND)
+            self.request_land(t_s, requests, "pose lost")
         base = self.current_reference()
         if self.land_from is None:
             self.land_from = (est.chi[Chi.XY].copy(), float(est.chi[Chi.Z]), t_s)
@@ -389,9 +408,7 @@ class _Flight:
         if math.isnan(self.landing_since_s):
             self.landing_since_s = t_s
         if t_s - self.landing_since_s > landing.timeout_s and not self.autopilot_landing:
-            self.autopilot_landing = True
-            self.event(t_s, "autopilot land", {"why": f"landing not finished in {landing.timeout_s:g} s"})
-            requests.insert(0, AutopilotRequest.LAND)
+            self.request_land(t_s, requests, f"landing not finished in {landing.timeout_s:g} s")
         if est.chi[Chi.Z] > self.rest_z_m + landing.spool_down_height_m and math.isnan(self.spool_down_since_s):
             return setpoint
         if math.isnan(self.spool_down_since_s):
@@ -456,6 +473,9 @@ class FlightCore:
 
     @property
     def flight(self) -> _Flight:
+        """The one flight of a core built without ``batch_size``."""
+        if self.batch_size is not None:
+            raise InputRejected(f"batch_size = {self.batch_size}: a batch has no single flight to report on")
         return self.flights[0]
 
     @property
@@ -488,15 +508,10 @@ class FlightCore:
         return self._each(None if self.batch_size is None else [None] * self.batch_size,
                           lambda f, _: f.relay.due(t_s, f.estimator.accepted_pose))
 
-    def settled_s(self) -> float:
-        """How long the estimator has run (the first flight's; a few frames settle the filter)."""
-        flight = self.flight
-        return flight.estimate.t_s - flight.first_estimate_t_s if flight.estimate is not None else 0.0
+    def state_problems(self, inputs: CoreInputs) -> list[str]:
+        return self.flight.state_problems(inputs)
 
-    def state_problems(self) -> list[str]:
-        return self.flight.state_problems()
-
-    def begin(self, t_s: float, reference: ReferenceSource | Sequence[ReferenceSource] | None = None) -> None:
+    def begin(self, reference: ReferenceSource | Sequence[ReferenceSource] | None = None) -> None:
         """Fly from where each flight's estimate stands: the mission (its sequencer, from the
         estimated start on the ground), or ``reference`` (one source per flight of a batch)."""
         sources = [None] * len(self.flights) if reference is None else \
@@ -513,16 +528,17 @@ class FlightCore:
         vehicle moves down dips, then climbs back to where it began)."""
         flight = self.flight
         flight.rest_z_m = 0.0 if math.isnan(flight.rest_z_m) else flight.rest_z_m
-        flight.failsafe.land_now(t_s, safety.abort("takeover after restart"))
+        flight.failsafe.land_now(t_s, safety.Fault(FaultKind.TAKEOVER, detail="takeover after restart"))
         flight.outcome = "takeover: landed"
         flight.autopilot_landing = True
+        flight.land_requested_t_s = t_s
         why = ("the autopilot is already landing: watch it down" if mode is FlightMode.LAND
                else "vehicle armed in the air: land")
         flight.event(t_s, "takeover", {"why": why, "autopilot_mode": mode.value if mode is not None else None})
-        if mode is FlightMode.LAND:
-            return ()
-        flight.event(t_s, "autopilot land", {"why": "takeover"})
-        return (AutopilotRequest.LAND,)
+        requests = takeover_requests(mode)
+        if requests:
+            flight.event(t_s, "autopilot land", {"why": "takeover"})
+        return requests
 
     def nothing_to_take_over(self, t_s: float) -> None:
         """A takeover whose vehicle touched down and disarmed before this flight looked."""
@@ -558,15 +574,18 @@ class FlightCore:
                 continue
             out = setpoint = None
             if flown[k]:
-                out = out_all if self.batch_size is None else lane_of(out_all, k)
+                out = out_all if self.batch_size is None else lane_of(out_all, k, self.batch_size)
                 hover = flight.hover_thrust_norm(lane_inputs)
                 setpoint = to_actuator_setpoint(out, self.cfg.rotors, self.cfg.control, hover) \
                     if self.output_mode is OutputMode.TORQUE else to_attitude_setpoint(out, self.cfg.control, hover)
             setpoint, joint_command, duty, stop = flight.finish(t_s, lane_inputs, out, setpoint, requests)
+            row = flight.row(t_s, lane_inputs, out, setpoint, joint_command)
+            if out is not None:
+                flight.touchdown(t_s, requests)
             results.append(CoreOutputs(
                 setpoint=setpoint, joint_command=joint_command, spool_duty=duty, spool_stop=stop,
-                mocap_forward=forward, requests=tuple(requests), events=tuple(flight.events),
-                row=flight.row(t_s, lane_inputs, out, setpoint, joint_command), running=flight.running))
+                mocap_forward=forward, requests=tuple(requests), events=tuple(flight.events), row=row,
+                running=flight.running))
         return results[0] if self.batch_size is None else results
 
     def _control(self, t_s: float, sensed, flown) -> ControlOutput:
@@ -599,4 +618,4 @@ class FlightCore:
 
 
 __all__ = ["AutopilotRequest", "CoreInputs", "CoreOutputs", "FlightCore", "MocapRelay", "ReferenceSource", "TickRow",
-           "hold_here", "lane_of"]
+           "hold_here", "lane_of", "takeover_requests"]

@@ -58,7 +58,8 @@ class FaultKind(enum.Enum):
     TILT = "tilt"
     RATE = "rate"
     POSITION_ERROR = "position error"
-    ABORT = "abort"  # the operator, a signal, a takeover
+    ABORT = "abort"  # the operator, a signal
+    TAKEOVER = "takeover"  # a vehicle found armed in the air after a restart
 
     @property
     def severity(self) -> Severity:
@@ -102,6 +103,8 @@ class Fault:
             return f"{self.subject} {self.detail}"
         if k is FaultKind.COMMAND_REFUSED:
             return f"{self.subject} refused by the device ({self.detail})"
+        if k is FaultKind.TAKEOVER:
+            return self.detail
         return f"abort: {self.detail}"
 
 

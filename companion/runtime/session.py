@@ -5,9 +5,10 @@
 the run ends), waits for the first samples, checks preflight, arms, primes the setpoint stream,
 switches to offboard and runs the fixed-rate loop. Each tick reads the newest sample of every
 port, hands them to :meth:`FlightCore.step <companion.core.flight_core.FlightCore.step>` and
-writes what it returns: the mocap frame to forward, a LAND request, the setpoint, the joint
-command, the spool command, a DISARM request, the events and the log row, in that order.
-Everything that decides lives in the core; this module only waits, reads and writes.
+writes what it returns, in this order: the mocap frame to forward, the events, a LAND request,
+the setpoint, the joint command, the spool command, the log row and a DISARM request. What a
+flight does lives in the core; this module decides only when the flight may start (every input
+present, the preflight checks passed, a mission or a takeover) and otherwise waits, reads and writes.
 :meth:`FlightSession.request_land` (SIGINT, SIGTERM, the operator's abort) makes the next tick
 start a controlled landing; the run then ends disarmed with the log closed.
 
@@ -27,12 +28,12 @@ import numpy as np
 from companion import frames
 from companion.config import VehicleConfig
 from companion.core import safety
-from companion.core.flight_core import AutopilotRequest, CoreInputs, CoreOutputs, FlightCore, TickRow
+from companion.core.flight_core import AutopilotRequest, CoreInputs, CoreOutputs, FlightCore, TickRow, takeover_requests
 from companion.core.metrics import rms_per_dof
 from companion.errors import DeviceError, InputRejected, PreflightError
 from companion.ports import ArmActuator, Clock, FlightLink, PoseSource, SpoolMotor
 from companion.runtime.loop import FixedRateLoop, LoopStats
-from companion.types import AttitudeSetpoint, Chi, Event, FlightMode, VehicleTelemetry
+from companion.types import N_DOF, AttitudeSetpoint, Chi, Event, VehicleTelemetry
 from missions import Mission
 
 FIRST_SAMPLES_TIMEOUT_S = 5.0
@@ -89,7 +90,7 @@ def read_inputs(ports: Ports, refused=(), land_request: str | None = None) -> Co
 async def land_unless_landing(flight: FlightLink, tel: VehicleTelemetry) -> bool:
     """Have the autopilot land, unless it already flies a landing (which nothing may interrupt):
     True when LAND was sent."""
-    if tel.flight_mode is FlightMode.LAND:
+    if not takeover_requests(tel.flight_mode):
         return False
     await flight.land()
     return True
@@ -123,20 +124,12 @@ class FlightSession:
     # --- public -----------------------------------------------------------------------------
 
     @property
-    def step(self) -> str:
+    def step_name(self) -> str:
         return self.core.step_name
 
     @property
     def failsafe(self):
         return self.core.failsafe
-
-    @property
-    def estimator(self):
-        return self.core.estimator
-
-    @property
-    def estimate(self):
-        return self.core.estimate
 
     def request_land(self, why: str = "abort requested") -> None:
         """Land now (SIGTERM, SIGINT, the operator's abort); safe to call from a signal handler."""
@@ -151,15 +144,15 @@ class FlightSession:
             if takeover:
                 tel = p.flight.telemetry()
                 requests = self.core.take_over(p.clock.now_s(), tel.flight_mode)
-                self._write_events(self.core.take_events())
                 if requests:
                     await p.flight.land()
+                self._write_events(self.core.take_events())
             elif self.mission is None:
                 self.core.nothing_to_take_over(p.clock.now_s())
                 self._write_events(self.core.take_events())
                 return self._result(LoopStats(rate_hz=self.cfg.loop.rate_hz))
             else:
-                self.core.begin(p.clock.now_s())
+                self.core.begin()
                 await self._arm_and_offboard()
             self.loop = FixedRateLoop(p.clock, self.cfg.loop.rate_hz, self._tick)
             try:
@@ -175,14 +168,17 @@ class FlightSession:
         """Wait for every input, check the autopilot; True when the vehicle is already armed."""
         p = self.ports
         t_end = p.clock.now_s() + FIRST_SAMPLES_TIMEOUT_S
+        all_since_s = math.nan  # the estimate's time when every input was first there
         while True:
             t, inputs = await self._observe()
             est = self.core.estimate
             fresh_pose = est is not None and est.pose_age_s <= self.cfg.safety.pose_stale_s  # not one the gate keeps rejecting
             have = {"mocap pose": fresh_pose, "autopilot telemetry": inputs.telemetry is not None,
                     "arm joints": inputs.joints is not None, "spool motor": inputs.spool is not None}
-            if all(have.values()) and self.core.settled_s() >= ESTIMATOR_SETTLE_S:
-                break
+            if all(have.values()):
+                all_since_s = est.t_s if math.isnan(all_since_s) else all_since_s
+                if est.t_s - all_since_s >= ESTIMATOR_SETTLE_S:
+                    break
             if t > t_end:
                 missing = [name for name, ok in have.items() if not ok]
                 raise DeviceError(f"no data within {FIRST_SAMPLES_TIMEOUT_S:g} s from: {', '.join(missing)}")
@@ -196,7 +192,7 @@ class FlightSession:
         t_settled = p.clock.now_s() + AUTOPILOT_SETTLE_S
         while True:  # mocap keeps flowing while the autopilot's checks come good
             problems = await p.flight.preflight_problems()
-            problems += self.core.state_problems() + self._device_faults()
+            problems += self.core.state_problems(read_inputs(p))
             if not problems:
                 break
             if p.clock.now_s() >= t_settled:
@@ -215,10 +211,6 @@ class FlightSession:
         if forward is not None:
             await p.flight.send_mocap(forward)
         return t, inputs
-
-    def _device_faults(self) -> list[str]:
-        faults = (safety.device_fault(self.ports.arm.fault), safety.device_fault(self.ports.spool.fault))
-        return [str(fault) for fault in faults if fault]
 
     async def _arm_and_offboard(self) -> None:
         p = self.ports
@@ -259,7 +251,7 @@ class FlightSession:
             await p.flight.send_mocap(out.mocap_forward)
         self._write_events(out.events)
         if AutopilotRequest.LAND in out.requests:
-            with contextlib.suppress(DeviceError):  # the core's own landing goes on; PX4's offboard loss lands it too
+            with contextlib.suppress(DeviceError):  # the core asks again while the autopilot is not landing
                 await p.flight.land()
         # a command a device refuses is a failsafe reason for the next tick, not the end of the run:
         # the autopilot keeps the last setpoint it took, the servos their last goal
@@ -277,6 +269,9 @@ class FlightSession:
             p.spool.stop_motor()
         elif out.spool_duty is not None:
             p.spool.set_duty(out.spool_duty)
+        if self._refused and not refused:  # logged when refusals begin, not every tick
+            first = self._refused[0]
+            self._write_events((Event(t_s, "command refused", {"what": first.subject, "why": first.detail}),))
         if out.row is not None:
             self._record(out.row)
         if AutopilotRequest.DISARM in out.requests:
@@ -307,12 +302,12 @@ class FlightSession:
                                 tracked=row.tracked, extra=row.extra)
         if self.progress is not None and row.t_s >= self._next_progress_s:
             self._next_progress_s = row.t_s + PROGRESS_PERIOD_S
-            self.progress({"t_s": row.t_s, "step": self.step if row.control is not None else "autopilot land",
+            self.progress({"t_s": row.t_s, "step": self.step_name if row.control is not None else "autopilot land",
                            "pos_error_m": float(np.linalg.norm(row.estimate.chi[Chi.POS] - row.reference.chi[Chi.POS]))})
 
     def _result(self, stats: LoopStats) -> RunResult:
-        chi = np.array(self._rows_chi).reshape(-1, 8)
-        ref = np.array(self._rows_ref).reshape(-1, 8)
+        chi = np.array(self._rows_chi).reshape(-1, N_DOF)
+        ref = np.array(self._rows_ref).reshape(-1, N_DOF)
         tracked = np.array(self._rows_tracked, dtype=bool)
         flight = self.core.flight
         return RunResult(

@@ -148,14 +148,14 @@ def fly(cfg, name, seconds, reference, scene=None, settle_s=1.0, seed=0, loop_hz
 
     t = 0.0
     # PX4 holds while the companion's filter takes up a few frames, then for the rest of ``settle_s``
-    while core.settled_s() < ESTIMATOR_SETTLE_S or t < settle_s:
+    while core.estimate is None or core.estimate.t_s < ESTIMATOR_SETTLE_S or t < settle_s:
         world.step_to(t)
         forward = core.observe(t, _inputs(world))
         if forward is not None:
             commander.external_pose(forward)
         t += period
     t0 = t
-    core.begin(t0, Scripted(reference, t0))
+    core.begin(Scripted(reference, t0))
     for k in range(int(round(seconds / period))):
         tick(t0 + k * period, record=True)
     events = [(t - t0, kind, detail) for t, kind, detail in world.plant.events]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -16,10 +17,10 @@ import pytest
 
 from companion.app.wiring import sim_backend
 from companion.config import load_vehicle
-from companion.core.flight_core import AutopilotRequest, CoreInputs, FlightCore
+from companion.core.flight_core import LAND_RETRY_S, AutopilotRequest, CoreInputs, FlightCore
 from companion.errors import InputRejected
 from companion.runtime.session import FlightSession
-from companion.types import Chi
+from companion.types import Chi, FlightMode
 from missions import load_mission
 
 HOVER = Path(__file__).parents[1] / "data" / "hover.toml"
@@ -43,9 +44,9 @@ def record_flight() -> list[tuple[str, float, CoreInputs | None]]:
         calls.append(("observe", t_s, inputs))
         return observe(t_s, inputs)
 
-    def recording_begin(t_s):
-        calls.append(("begin", t_s, None))
-        return begin(t_s)
+    def recording_begin():
+        calls.append(("begin", math.nan, None))
+        return begin()
 
     def recording_step(t_s, inputs):
         calls.append(("step", t_s, inputs))
@@ -72,7 +73,7 @@ def replay(core: FlightCore, calls, lanes) -> list:
         if kind == "observe":
             core.observe(t_s, lanes(inputs))
         elif kind == "begin":
-            core.begin(t_s)
+            core.begin()
         else:
             outputs.append(core.step(t_s, lanes(inputs)))
     return outputs
@@ -88,35 +89,79 @@ def calls():
     return record_flight()
 
 
+POSE_DROPPED = 5  # loses its pose from the third tick: holds, then the autopilot lands it
+DISARMED = 9  # its autopilot reports disarmed from tick 120: the flight ends
+DROP_FROM_TICK, DISARM_FROM_TICK = 2, 120
+
+
+def lane_inputs(k: int, shifts: np.ndarray, steps_from_call: int):
+    """Flight ``k``'s view of the recorded stream, displaced, and for two flights cut short
+    (``steps_from_call``: how many recorded calls come before the first step)."""
+    calls_seen = iter(range(10 ** 9))
+
+    def view(inputs):
+        call = next(calls_seen)
+        out = displaced(inputs, shifts[k])
+        tick = call - steps_from_call
+        if out is None or tick < 0:
+            return out
+        if k == POSE_DROPPED and tick >= DROP_FROM_TICK:
+            out = dataclasses.replace(out, pose=None)
+        if k == DISARMED and tick >= DISARM_FROM_TICK:
+            out = dataclasses.replace(out, telemetry=dataclasses.replace(out.telemetry, armed=False))
+        return out
+    return view
+
+
 def _numbers(out) -> dict[str, np.ndarray]:
     """Every figure a flight's output carries, for comparison."""
-    sp, jc, row = out.setpoint, out.joint_command, out.row
-    return {"q_wxyz": sp.q_wxyz, "thrust_norm": np.array(sp.thrust_norm),
-            "goal_alpha_rad": jc.goal_alpha_rad, "chi": row.estimate.chi, "dchi": row.estimate.dchi,
-            "chi_ref": row.chi_ref, "reference_dchi": row.reference.dchi, "tau": row.control.tau,
-            "k_hat": np.asarray(row.control.diagnostics.get("k_hat", np.zeros(1)))}
+    numbers: dict[str, np.ndarray] = {}
+    if out.setpoint is not None:
+        numbers.update(q_wxyz=out.setpoint.q_wxyz, thrust_norm=np.array(out.setpoint.thrust_norm))
+    if out.joint_command is not None:
+        numbers["goal_alpha_rad"] = out.joint_command.goal_alpha_rad
+    if out.mocap_forward is not None:
+        numbers["mocap_forward"] = out.mocap_forward.pos_enu_m
+    row = out.row
+    if row is not None:
+        numbers.update(chi=row.estimate.chi, dchi=row.estimate.dchi, chi_ref=row.chi_ref,
+                       reference_dchi=row.reference.dchi)
+        if row.control is not None:
+            numbers["tau"] = row.control.tau
+            numbers.update({f"diagnostics.{k}": np.asarray(v) for k, v in row.control.diagnostics.items()})
+    return numbers
 
 
 def test_a_flight_gives_the_same_outputs_alone_and_inside_a_batch_of_64(calls):
+    first_step = next(i for i, (kind, _, _) in enumerate(c for c in calls if c[0] != "begin") if kind == "step")
     shifts = offsets(BATCH)
     batch = FlightCore(CFG, load_mission(HOVER, vehicle=CFG), batch_size=BATCH)
-    batched = replay(batch, calls, lambda inputs: [displaced(inputs, shifts[k]) for k in range(BATCH)])
+    views = [lane_inputs(k, shifts, first_step) for k in range(BATCH)]
+    batched = replay(batch, calls, lambda inputs: [view(inputs) for view in views])
     assert len(batched) == RECORDED_TICKS
-    for k in (0, BATCH - 1):
-        alone = replay(FlightCore(CFG, load_mission(HOVER, vehicle=CFG)), calls, lambda inputs: displaced(inputs, shifts[k]))
+    for k in (0, POSE_DROPPED, DISARMED, BATCH - 1):
+        alone = replay(FlightCore(CFG, load_mission(HOVER, vehicle=CFG)), calls, lane_inputs(k, shifts, first_step))
         for tick, (one, many) in enumerate(zip(alone, batched)):
             other = many[k]
             assert (one.requests, one.running, one.spool_duty, one.spool_stop) == \
                 (other.requests, other.running, other.spool_duty, other.spool_stop)
-            assert [(e.kind, e.t_s) for e in one.events] == [(e.kind, e.t_s) for e in other.events]
-            for name, value in _numbers(one).items():
-                np.testing.assert_allclose(_numbers(other)[name], value, rtol=0.0, atol=1e-12,
+            assert [(e.t_s, e.kind, e.detail) for e in one.events] == [(e.t_s, e.kind, e.detail) for e in other.events]
+            mine, theirs = _numbers(one), _numbers(other)
+            assert mine.keys() == theirs.keys(), (k, tick)
+            for name, value in mine.items():
+                np.testing.assert_allclose(theirs[name], value, rtol=0.0, atol=1e-12,
                                            err_msg=f"flight {k}, tick {tick}: {name}")
-    # the flights differ (a batch that broadcast one flight to all would pass the above)
-    final = [out.row.estimate.chi[Chi.XY] for out in batched[-1]]
+    last = batched[-1]
+    # the flights differ (a batch that broadcast one flight to all would pass the above) ...
+    final = [out.row.estimate.chi[Chi.XY] for k, out in enumerate(last) if k not in (POSE_DROPPED, DISARMED)]
     assert np.ptp(np.array(final)[:, 0]) > 0.2
-    # and the law flew: the vehicle is climbing, the reference rising
-    assert batched[-1][0].row.reference.dchi[Chi.Z] > 0.0
+    # ... the law flew: the vehicle is climbing, the reference rising ...
+    assert last[0].row.reference.dchi[Chi.Z] > 0.0 and last[0].setpoint is not None
+    # ... one flight's autopilot lands it (the law's output for it dropped), one has ended
+    assert last[POSE_DROPPED].setpoint is None and last[POSE_DROPPED].running
+    assert sum(AutopilotRequest.LAND in out[POSE_DROPPED].requests for out in batched) == 1
+    assert not last[DISARMED].running and last[DISARMED].row is None
+    assert [e.kind for out in batched for e in out[DISARMED].events if e.kind == "disarmed"] == ["disarmed"]
 
 
 def test_the_batch_takes_exactly_one_input_per_flight(calls):
@@ -142,3 +187,18 @@ def test_a_pose_lost_in_flight_asks_the_autopilot_to_land_once(calls):
     assert CFG.safety.pose_lost_s < pose_age_s <= CFG.safety.pose_lost_s + period  # at the first tick past the limit
     assert out.setpoint is None and out.running
     assert outputs[-1].setpoint is not None
+
+
+def test_a_land_the_autopilot_has_not_taken_up_is_asked_again_until_it_lands(calls):
+    """A LAND refused or lost on the link must not leave the vehicle to PX4's offboard-loss action."""
+    core = FlightCore(CFG, load_mission(HOVER, vehicle=CFG))
+    replay(core, calls, lambda inputs: inputs)
+    t, inputs = calls[-1][1], dataclasses.replace(calls[-1][2], pose=None)
+    period, asked = 1.0 / CFG.loop.rate_hz, []
+    for k in range(1, int((CFG.safety.pose_lost_s + 2.5 * LAND_RETRY_S) / period)):
+        asked += [t + k * period for r in core.step(t + k * period, inputs).requests if r is AutopilotRequest.LAND]
+    assert len(asked) == 3 and np.allclose(np.diff(asked), LAND_RETRY_S, atol=period)
+    landing = dataclasses.replace(inputs, telemetry=dataclasses.replace(inputs.telemetry, flight_mode=FlightMode.LAND))
+    t_last = t + k * period
+    again = [r for j in range(1, int(3 * LAND_RETRY_S / period)) for r in core.step(t_last + j * period, landing).requests]
+    assert again == []  # the autopilot flies its landing: nothing interrupts it
