@@ -51,7 +51,7 @@ def test_glitch_frames_never_reach_the_autopilot_and_the_hover_carries_on():
     sent_error_m = [np.linalg.norm(pose.pos_enu_m - truth) for _, pose, truth in forwarded]
     assert max(sent_error_m) < 0.02  # each forwarded pose is the vehicle, to within its motion since capture
     assert len(forwarded) > 100  # and the stream to the autopilot went on
-    stats = flown["companion"].estimator.stats
+    stats = flown["companion"].core.estimator.stats
     assert stats.verdicts[PoseVerdict.ACCEPTED] > 500 and stats.rejected == len(glitched) and stats.tracks_lost == 0
     after = result.t_s >= acted_s
     assert np.abs(result.chi[after, :3] - result.chi_true[after, :3]).max() < 0.02
