@@ -413,7 +413,7 @@ class _Flight:
             return setpoint
         if math.isnan(self.spool_down_since_s):
             self.spool_down_since_s = t_s
-            self.event(t_s, "spool down", {})
+            self.event(t_s, "spool_down", {})
         factor = max(0.0, 1.0 - (t_s - self.spool_down_since_s) / landing.spool_down_s)
         return dataclasses.replace(setpoint, thrust_norm=float(setpoint.thrust_norm) * factor)
 

@@ -181,12 +181,14 @@ class FlightLog:
     ``metadata`` becomes the ``run`` record, written first: the config hash, software version,
     PX4 parameters, the mission file… The report reads ``controller`` (``adaptive``/``asmc``/
     ``pid``), ``mission`` (a mission id such as ``swoop-grasp:case2``) and optionally ``label``.
-    Times are the companion clock's seconds (MCAP log time, ns); the publish time is wall time.
+    Each message carries the companion clock's seconds as ``t_s``; its MCAP log time is the run's
+    start on the wall clock plus that (``start_unix_s``, by default when the log is opened), so a
+    viewer shows the flight when it flew, lockstep or not. The publish time is when it was written.
     """
 
     def __init__(self, path: str | Path, *, metadata: Mapping[str, Any] | None = None,
                  flush_interval_s: float = 0.5, fsync_interval_s: float = 5.0,
-                 wall_clock: Callable[[], float] = time.monotonic):
+                 wall_clock: Callable[[], float] = time.monotonic, start_unix_s: float | None = None):
         if not 0.0 < flush_interval_s <= 1.0:
             raise field_error("flush_interval_s", flush_interval_s, "must be within (0, 1]: a crash may lose at most a second")
         self.path = Path(path)
@@ -196,6 +198,10 @@ class FlightLog:
         self._channels: dict[str, int] = {}
         self._sequence = 0
         self._clock = wall_clock
+        start = time.time() if start_unix_s is None else start_unix_s
+        if not math.isfinite(start) or start < 0.0:
+            raise field_error("start_unix_s", start, "must be a finite time after 1970")
+        self._start_ns = round(start * 1e9)
         self._flush_interval_s, self._fsync_interval_s = flush_interval_s, fsync_interval_s
         self._last_flush = self._last_fsync = wall_clock()
         self._fsync = _BackgroundFsync(self._file.fileno(), self.path.name)
@@ -231,9 +237,10 @@ class FlightLog:
         """One message stamped with the tick's ``t_s`` (it replaces a ``t_s`` of the payload's own)."""
         safe = {**to_json_safe(payload), "t_s": to_json_safe(t_s)}
         data = _ENCODER.encode(safe).encode()
-        log_time_ns = round(t_s * 1e9)
-        if log_time_ns < 0:
+        offset_ns = round(t_s * 1e9)
+        if offset_ns < 0:
             raise ValueError(f"t_s = {t_s!r}: the log's clock must not be negative")
+        log_time_ns = self._start_ns + offset_ns
         self._sequence += 1
         self._writer.add_message(self._channel(name, safe), log_time=log_time_ns, data=data,
                                  publish_time=time.time_ns(), sequence=self._sequence)

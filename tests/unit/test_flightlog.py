@@ -197,3 +197,21 @@ def test_json_encoding_turns_non_finite_numbers_into_null():
         loads_json_strict('{"x": NaN}')
     with pytest.raises(TypeError, match="cannot log a object"):
         to_json_safe(object())
+
+
+def test_log_times_are_the_run_start_on_the_wall_clock_plus_the_tick_time(tmp_path):
+    """A viewer shows the flight when it flew (not in 1970); the tick's own time stays in ``t_s``."""
+    start_unix_s = 1_797_500_000.25  # 2026-12-17
+    rng = np.random.default_rng(0)
+    with FlightLog(tmp_path / "run.mcap", start_unix_s=start_unix_s) as log:
+        for i in range(3):
+            log.write_tick(**_tick(rng, i))
+        log.write_event(0.0125, "grasped", {})
+    with open(tmp_path / "run.mcap", "rb") as f:
+        stamped = [(channel.topic, message.log_time, json.loads(message.data)["t_s"])
+                   for _, channel, message in make_reader(f).iter_messages()]
+    assert stamped and all(log_time == round(start_unix_s * 1e9) + round(t_s * 1e9) for _, log_time, t_s in stamped)
+    assert {topic for topic, _, _ in stamped} >= {"/estimate", "/reference", "/events"}
+    assert read_log(tmp_path / "run.mcap")["estimate"]["t_s"].tolist() == [0.0, 0.005, 0.01]
+    with pytest.raises(ValueError, match="start_unix_s"):
+        FlightLog(tmp_path / "bad.mcap", start_unix_s=float("nan"))
