@@ -17,8 +17,9 @@
   law did not close gets no % reduction ("—", the reason below): the same loop flew it under both
   controllers, so its error says nothing about them.
 * :func:`controller_comparison` — the ``compare`` command's table and JSON from each flight's summary.
-* :func:`error_figure` — error vs time, one subplot per DOF, every run overlaid, the grasp instant
-  of each run marked (the paper's Figs. 6–11).
+* :func:`error_figure` — error e = actual − reference vs time, one subplot per DOF, every run
+  overlaid (each thinner than the one before, so that coinciding curves show), each run's grasp
+  and release marked, the RMS window shaded and each run's RMS in its panel (the paper's Figs. 6–11).
 * :func:`report_from_logs` — all of it from MCAP logs: a text table, a JSON summary and PNGs, and
   what each log covers (where it ends, which mission steps and events it reaches).
 
@@ -271,6 +272,7 @@ class RunErrors:
     tracked: np.ndarray  # (N,) bool
     grasp_t_s: float | None
     rms: dict[str, float]
+    release_t_s: float | None = None  # the release routine's end: the object let go
 
 
 def _grasp_time(record: FlightRecord) -> float | None:
@@ -284,6 +286,10 @@ def _grasp_time(record: FlightRecord) -> float | None:
         if rises.size:
             return float(gripper["t_s"][rises[0]])
     return None
+
+
+def _release_time(record: FlightRecord) -> float | None:
+    return next((event.t_s for event in record.events if event.kind == "release_done"), None)
 
 
 def _tracked_mask(record: FlightRecord, t_s: np.ndarray, flags: np.ndarray | None) -> np.ndarray:
@@ -312,32 +318,54 @@ def run_errors(record: FlightRecord, label: str | None = None, source: str = "es
     chi = state["chi"][i_state]
     return RunErrors(label=label or str(record.run.get("label") or record.run.get("controller") or record.path.stem),
                      t_s=t_s, error=in_report_units(tracking_error(chi, chi_ref)), tracked=tracked,
-                     grasp_t_s=_grasp_time(record), rms=rms_per_dof(chi, chi_ref, tracked))
+                     grasp_t_s=_grasp_time(record), rms=rms_per_dof(chi, chi_ref, tracked),
+                     release_t_s=_release_time(record))
 
 
 # --- figures ---------------------------------------------------------------------------------------
 
 def error_figure(runs: Sequence[RunErrors], group: str, title: str = "") -> Figure:
-    """Error vs time of one DOF group (``position``, ``attitude``, ``arm``), runs overlaid, each
-    run's grasp instant a dashed vertical line in its colour."""
+    """Error e = actual − reference vs time of one DOF group (``position``, ``attitude``,
+    ``arm``), runs overlaid (each thinner than the one before, so that coinciding curves all
+    show), each run's grasp a dashed and its release a dotted vertical line in its colour, the
+    first run's tracked window (where the RMS is taken) shaded, and each run's RMS in the panel."""
     dofs = FIGURE_GROUPS[group]
     fig = Figure(figsize=FIGURE_SIZE_IN, dpi=FIGURE_DPI)
     FigureCanvasAgg(fig)
     axes = fig.subplots(len(dofs), 1, sharex=True, squeeze=False)[:, 0]
+    window = _tracked_span(runs[0]) if runs else None
     for ax, dof in zip(axes, dofs):
         name, unit = DOF_KEYS[dof].rsplit("_", 1)
+        if window is not None:
+            ax.axvspan(*window, color="0.9", zorder=0, label="RMS window" if ax is axes[0] else None)
+        rms_lines = []
         for k, run in enumerate(runs):
             colour = f"C{k}"
-            ax.plot(run.t_s, run.error[:, dof], color=colour, linewidth=0.9, label=run.label)
+            ax.plot(run.t_s, run.error[:, dof], color=colour, linewidth=max(2.4 - 0.7 * k, 0.6), label=run.label)
             if run.grasp_t_s is not None:
                 ax.axvline(run.grasp_t_s, color=colour, linestyle="--", linewidth=0.9)
+            if run.release_t_s is not None:
+                ax.axvline(run.release_t_s, color=colour, linestyle=":", linewidth=1.2)
+            value = run.rms.get(DOF_KEYS[dof])
+            if value is not None and math.isfinite(value):
+                rms_lines.append(f"RMS {run.label}: {_fmt(value, _rms_decimals(DOF_KEYS[dof]))} {unit}")
+        if rms_lines:
+            ax.text(0.005, 0.97, "\n".join(rms_lines), transform=ax.transAxes, va="top", fontsize="x-small",
+                    bbox={"facecolor": "white", "alpha": 0.7, "linewidth": 0})
         ax.set_ylabel(f"e_{name} ({unit})")
         ax.grid(True, linewidth=0.3)
-    axes[0].legend(loc="upper right", fontsize="small")
-    axes[0].set_title(title or f"{group} tracking error (dashed: grasp)")
+    axes[0].legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=4, fontsize="small", frameon=False)
+    fig.suptitle(title or f"{group} tracking error, e = actual − reference (dashed: grasp, dotted: release)",
+                 fontsize="medium")
     axes[-1].set_xlabel("t (s)")
     fig.tight_layout()
     return fig
+
+
+def _tracked_span(run: RunErrors) -> tuple[float, float] | None:
+    """From the first to the last tracked tick."""
+    ticks = run.t_s[np.asarray(run.tracked, dtype=bool)]
+    return (float(ticks[0]), float(ticks[-1])) if ticks.size else None
 
 
 def save_png(fig: Figure, path: str | Path) -> Path:
@@ -493,7 +521,8 @@ def report_from_logs(paths: Sequence[str | Path], out_dir: str | Path, labels: S
     table_path.write_text(table, encoding="utf-8")
     figures = []
     for group in FIGURE_GROUPS:
-        fig = error_figure(runs, group, title=f"{missions[0] or 'run'}: {group} tracking error (dashed: grasp)")
+        fig = error_figure(runs, group, title=f"{missions[0] or 'run'}: {group} tracking error, "
+                                              "e = actual − reference (dashed: grasp, dotted: release)")
         figures.append(save_png(fig, out / f"errors_{group}.png"))
     summary = to_json_safe({
         "source": source, "mission": missions[0], "partial": any(r.truncated for r in records),

@@ -128,13 +128,26 @@ def test_a_column_another_loop_closed_is_shown_but_gets_no_reduction():
 
 def test_error_figure_is_800_by_600_with_each_grasp_marked(tmp_path):
     t = np.linspace(0.0, 20.0, 401)
-    runs = [RunErrors(label=name, t_s=t, error=np.outer(np.sin(t), np.ones(8)) * k, tracked=np.ones_like(t, bool),
-                      grasp_t_s=grasp, rms={}) for k, (name, grasp) in enumerate((("case1", 7.4), ("case3", 8.6)), 1)]
+    tracked = (t >= 4.5) & (t < 18.0)
+    runs = [RunErrors(label=name, t_s=t, error=np.outer(np.sin(t), np.ones(8)) * k, tracked=tracked,
+                      grasp_t_s=grasp, rms={"x_m": 0.05 * k}, release_t_s=release)
+            for k, (name, grasp, release) in enumerate((("case1", 7.4, 14.0), ("case3", 8.6, 15.5)), 1)]
     fig = error_figure(runs, "position")
     assert len(fig.axes) == 3
     for ax in fig.axes:
         marks = sorted(line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == "--")
         assert marks == [7.4, 8.6]
+        releases = sorted(line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == ":")
+        assert releases == [14.0, 15.5]
+        # the RMS window shaded, from the first to the last tracked tick
+        (window,) = ax.patches
+        x0, x1 = window.get_x(), window.get_x() + window.get_width()
+        assert (x0, x1) == pytest.approx((t[tracked][0], t[tracked][-1]))
+        # coinciding curves stay visible: each run drawn thinner than the one before
+        widths = [line.get_linewidth() for line in ax.lines if line.get_label() in ("case1", "case3")]
+        assert widths[0] > widths[1]
+    assert "e = actual − reference" in fig.texts[0].get_text()
+    assert [text.get_text() for text in fig.axes[0].texts] == ["RMS case1: 0.050 m\nRMS case3: 0.100 m"]
     path = save_png(fig, tmp_path / "position.png")
     assert _png_size(path) == (800, 600)
     assert len(error_figure(runs, "arm").axes) == 2
