@@ -52,7 +52,7 @@ class _Flight:
     mission_id: str
     mission: Any  # None: a takeover
     backend: Backend
-    stack: contextlib.ExitStack
+    stack: contextlib.AsyncExitStack
     run_dir: Path
     session: FlightSession | None = None  # once it flies
     task: asyncio.Task | None = None
@@ -263,14 +263,13 @@ class Daemon:
 
     # --- flights ----------------------------------------------------------------------------
 
-    async def _open_backend(self, mission, stack) -> Backend:
-        """Open the backend off the event loop: the emulated one waits seconds for its process."""
+    async def _open_backend(self, mission, stack: contextlib.AsyncExitStack) -> Backend:
+        """Open the backend off the event loop (the emulated one waits seconds for its process),
+        closed off it too when ``stack`` closes."""
         backend_cm = open_backend(self.backend, self.cfg, mission, seed=self.seed, realtime=True, site=self.site)
-        if isinstance(stack, contextlib.AsyncExitStack):
-            backend = await asyncio.to_thread(backend_cm.__enter__)
-            stack.push_async_callback(asyncio.to_thread, backend_cm.__exit__, None, None, None)
-            return backend
-        return await asyncio.to_thread(stack.enter_context, backend_cm)
+        backend = await asyncio.to_thread(backend_cm.__enter__)
+        stack.push_async_callback(asyncio.to_thread, backend_cm.__exit__, None, None, None)
+        return backend
 
     async def _begin_flight(self, mission, takeover: bool = False) -> _Flight:
         self._busy_since = time.monotonic()
@@ -280,7 +279,7 @@ class Daemon:
             name = "takeover" if takeover else mission.id.replace(":", "-")
             run_dir = self.runs_dir / f"{time.strftime('%Y%m%d-%H%M%S')}-{self._runs:03d}-{name}"
             run_dir.mkdir(parents=True, exist_ok=True)
-            stack = contextlib.ExitStack()
+            stack = contextlib.AsyncExitStack()
             backend = await self._open_backend(mission or self.scene_mission, stack)
             flight = _Flight(mission_id=name, mission=None if takeover else mission, backend=backend, stack=stack,
                              run_dir=run_dir)
@@ -328,7 +327,7 @@ class Daemon:
             self._busy_since = time.monotonic()
             if flight.session is not None and flight.session.loop is not None:
                 self._ticks_before += flight.session.loop.stats.ticks
-            await asyncio.to_thread(flight.stack.close)
+            await flight.stack.aclose()
         self.last_run = {"mission": flight.mission_id, "outcome": summary["outcome"], "run_dir": str(flight.run_dir),
                          "events": [f"{t:7.2f} s {kind} {dumps_json_safe(d)}" for t, kind, d in flight.events]}
         self._say(f"end {flight.mission_id}: {summary['outcome']}")

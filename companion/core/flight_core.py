@@ -248,9 +248,8 @@ class _Flight:
         dt = 0.0 if math.isnan(self.last_t_s) else t_s - self.last_t_s
         self.last_t_s, self.dt_s = t_s, dt
         tel = inputs.telemetry
-        est = self.estimator.update(t_s, inputs.pose, tel.imu if tel is not None else None, inputs.joints)
-        est = self.estimate = est or self.estimate
-        forward = self.relay.due(t_s, self.estimator.accepted_pose)
+        forward = self.observe(t_s, inputs)
+        est = self.estimate
         self._note_mocap_track(t_s)
         requests: list[AutopilotRequest] = []
         if tel is not None and not tel.armed:
