@@ -180,6 +180,13 @@ class Tray(Section):
     def heading_rad(self) -> float:
         return math.radians(self.heading_deg)
 
+    def holds(self, point_enu_m) -> bool:
+        """Whether a point (x, y[, z], world ENU) lies over the tray's inside."""
+        dx, dy = point_enu_m[0] - self.position_m[0], point_enu_m[1] - self.position_m[1]
+        c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
+        along, across = c * dx + s * dy, -s * dx + c * dy
+        return abs(along) <= 0.5 * self.size_m[0] and abs(across) <= 0.5 * self.size_m[1]
+
 
 OBJECT_TYPES: dict[str, type[MissionObject]] = {cls.kind: cls for cls in (LyingObject, StandingObject)}
 

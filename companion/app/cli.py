@@ -18,6 +18,7 @@ from companion.errors import AerograspError, ConfigError, field_error
 
 BACKENDS = ("auto", "sim", "emulated", "hardware")
 CONTROLLERS = ("adaptive", "asmc", "pid")
+SWEEP_ENGINES = ("processes", "dask")
 
 
 SEED_MAX = 2**32 - 1  # the simulator's generators take any non-negative integer; 32 bits is plenty and stays printable
@@ -71,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--live", nargs="?", const="", metavar="[HOST][:PORT]",
                      help="serve the flight live to Foxglove over a WebSocket (default 127.0.0.1:8765: this computer "
                           "only; name an address of this computer's on the lab network to serve the lab)")
+    run.add_argument("--trial", type=int, metavar="SEED",
+                     help="fly this randomized trial of `sweep` (its trial seed, as sweep.json lists it) on the "
+                          "simulator, with its log and figures; --truth is then randomized or nominal")
     _add_run_options(run)
     _add_endpoint_options(run)
 
@@ -79,6 +83,23 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--controllers", default="adaptive,asmc", help="comma-separated, e.g. adaptive,asmc,pid")
     cmp_.add_argument("--json", type=Path, help=JSON_HELP)
     _add_run_options(cmp_)
+
+    swp = sub.add_parser("sweep", help="many randomized trials per controller on the simulator: success rates and RMS spreads")
+    swp.add_argument("mission")
+    swp.add_argument("--trials", type=int, default=100, help="trials per controller (default 100)")
+    swp.add_argument("--controllers", default="adaptive,asmc,pid", help="comma-separated (default adaptive,asmc,pid)")
+    swp.add_argument("--engine", choices=SWEEP_ENGINES,
+                     help="processes (default: local worker processes) or dask (a local cluster on loopback, or --dask)")
+    swp.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786")
+    swp.add_argument("--workers", type=int, help="local worker processes (default: this computer's cores)")
+    swp.add_argument("--json", type=Path, help=JSON_HELP)
+    swp.add_argument("--quiet", action="store_true", help="no progress bars")
+    swp.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
+    swp.add_argument("--seed", type=int, default=0, help=f"the sweep's seed: trial k's own seed derives from it (0…{SEED_MAX})")
+    swp.add_argument("--truth", choices=TRUTH_KINDS, help="each trial's vehicle: randomized (the default, from its "
+                                                          "seed) or nominal")
+    swp.add_argument("--out", type=Path, help="directory for sweep.json, the table and the figures "
+                                              "(default: runs/sweep-<mission>-seed<N>)")
 
     sub.add_parser("missions", help="list the built-in missions")
     val = sub.add_parser("validate", help="check a mission file against the schema")
@@ -176,6 +197,22 @@ def _check_args(args: argparse.Namespace) -> None:
     seed = getattr(args, "seed", None)
     if seed is not None and not 0 <= seed <= SEED_MAX:
         raise field_error("--seed", seed, f"must be an integer within [0, {SEED_MAX}]")
+    trial = getattr(args, "trial", None)
+    if trial is not None:
+        if not 0 <= trial <= SEED_MAX:
+            raise field_error("--trial", trial, f"must be an integer within [0, {SEED_MAX}]")
+        if getattr(args, "backend", "sim") not in ("auto", "sim"):
+            raise field_error("--trial", trial, f"flies on the simulator only (got --backend {args.backend})")
+        if args.truth not in (None, *TRUTH_KINDS):
+            raise field_error("--truth", args.truth, "must be randomized or nominal with --trial")
+        args.backend = "sim"
+    if args.command == "sweep":
+        from companion.app.sweep import MAX_TRIALS, MAX_WORKERS
+
+        for flag, limit in (("trials", MAX_TRIALS), ("workers", MAX_WORKERS)):
+            value = getattr(args, flag)
+            if value is not None and not 1 <= value <= limit:
+                raise field_error(f"--{flag}", value, f"must be an integer within [1, {limit}]")
     lines = getattr(args, "lines", None)
     if lines is not None and not 1 <= lines <= 1000:
         raise field_error("--lines", lines, "must be an integer within [1, 1000]")
@@ -207,6 +244,8 @@ def _dispatch(args: argparse.Namespace) -> tuple[int, object]:
         return (0 if summary["outcome"] == "completed" else 6), summary
     if args.command == "compare":
         return 0, runner.compare_command(args)
+    if args.command == "sweep":
+        return 0, runner.sweep_command(args)
     if args.command == "missions":
         from missions import builtin_missions
 

@@ -29,7 +29,7 @@ from companion.app.report import (DOF_KEYS, RUN_LOG_NAME, closed_by_of, comparis
                      report_from_logs)
 from companion.app.report import paper_rows as _paper_rows
 from companion.app.outputs import prepare_output_dir, shipped_dir
-from companion.app.wiring import Backend, open_backend, simulated_truth
+from companion.app.wiring import Backend, open_backend, simulated_truth, trial_backend, trial_conditions
 
 RUNS_DIR = Path("runs")
 LAYOUT_FILE = "aerograsp-layout.json"  # the shipped Foxglove layout
@@ -58,22 +58,42 @@ def _choose_backend(requested: str, cfg: VehicleConfig, site: SiteConfig, say: C
 def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = "adaptive", seed: int = 0,
         out_dir: Path | None = None, realtime: bool = False, progress: Callable[[dict], None] | None = None,
         site: SiteConfig | None = None, truth: str = "randomized", live: tuple[str, int] | None = None,
-        say: Callable[[str], None] = print) -> dict:
+        say: Callable[[str], None] = print, trial: int | None = None) -> dict:
     """Fly one mission on a backend and write its run directory; returns the summary. ``truth``
     is the simulated vehicle's (``--truth``); the hardware has its own. ``live`` (host, port)
-    serves the flight to Foxglove while it flies."""
-    vehicle_truth = simulated_truth(backend, truth, cfg, seed)  # a bad truth file stops here, before any output
+    serves the flight to Foxglove while it flies. ``trial`` (a trial seed, sim only) flies that
+    randomized trial of ``sweep`` (its truth of kind ``truth``), with its log and figures."""
+    if trial is not None:
+        conditions = trial_conditions(cfg, mission, trial, truth)
+        seed, vehicle_truth, stem = trial, conditions.truth, f"trial{trial}"
+    else:
+        conditions, stem = None, f"seed{seed}"
+        vehicle_truth = simulated_truth(backend, truth, cfg, seed)  # a bad truth file stops here, before any output
     out_dir = prepare_output_dir("--out", out_dir if out_dir is not None else
-                                 RUNS_DIR / f"{mission.id.replace(':', '-')}-{controller}-seed{seed}")
+                                 RUNS_DIR / f"{mission.id.replace(':', '-')}-{controller}-{stem}")
     with contextlib.ExitStack() as stack:
         view = stack.enter_context(LiveView(*live)) if live is not None else None
         if view is not None:
             say(f"live view: {view.url} (Foxglove: Open connection → Foxglove WebSocket; layout: "
                 f"{shipped_dir('foxglove') / LAYOUT_FILE})")
-        be = stack.enter_context(open_backend(backend, cfg, mission, seed=seed, realtime=realtime, site=site,
-                                              truth=vehicle_truth))
-        return asyncio.run(_fly_with_signals(be, cfg, mission, controller=controller, seed=seed, run_dir=out_dir,
-                                             progress=progress, live=view))
+        be = trial_backend(cfg, mission, conditions, realtime) if conditions is not None else \
+            stack.enter_context(open_backend(backend, cfg, mission, seed=seed, realtime=realtime, site=site,
+                                             truth=vehicle_truth))
+        summary = asyncio.run(_fly_with_signals(be, cfg, mission, controller=controller, seed=seed, run_dir=out_dir,
+                                                progress=progress, live=view))
+    if conditions is not None:
+        summary["trial"] = {**conditions.summary(cfg), **_trial_verdict(summary, mission)}
+        (out_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
+    return summary
+
+
+def _trial_verdict(summary: dict, mission) -> dict:
+    """A trial's success and failure kind, as ``sweep`` counts them."""
+    from companion.app.sweep import classify, failure_key, grasp_expected
+
+    failure = classify(summary["outcome_kind"], summary["grasp"], mission.tray, grasp_expected(mission))
+    return {"success": failure is None,
+            "failure": None if failure is None else failure_key(failure, summary["outcome_fault"])}
 
 
 async def _fly_with_signals(be: Backend, cfg: VehicleConfig, mission, **kwargs) -> dict:
@@ -158,9 +178,10 @@ def summarize(result: RunResult, *, mission: str, backend: str, controller: str,
         "mission": mission, "backend": backend, "controller": controller, "output_mode": output_mode,
         "joint_mode": joint_mode, "seed": seed,
         "sim_time_s": result.sim_time_s, "wall_time_s": wall_time_s, "outcome": result.outcome,
+        "outcome_kind": result.outcome_kind, "outcome_fault": result.outcome_fault,
         "rms": {key: result.rms.get(key, math.nan) for key in DOF_KEYS},
         "grasp": {"triggered": grasp["triggered"], "t_s": grasp["t_s"], "offset_mm": grasp["offset_mm"],
-                  "held": grasp["held"], "released_t_s": grasp["released_t_s"],
+                  "held": grasp["held"], "released_t_s": grasp["released_t_s"], "broke_away": grasp.get("broke_away"),
                   "object_landed_enu_m": grasp.get("object_landed_enu_m")},
         "loop": {"rate_hz": result.loop.rate_hz, "ticks": result.loop.ticks, "overruns": result.loop.overruns},
         "truth": truth,
@@ -226,6 +247,17 @@ def _print_summary(summary: dict) -> None:
     print(f"run directory: {Path(summary['log']).parent}")
 
 
+def parse_controllers(flag: str, text: str) -> tuple[str, ...]:
+    """A comma-separated list of distinct controllers, each one the core can build."""
+    from companion.core.control import CONTROLLERS
+
+    names = tuple(c.strip() for c in text.split(",") if c.strip())
+    if not names or any(c not in CONTROLLERS for c in names) or len(set(names)) != len(names):
+        raise ConfigError(f"{flag} = {text!r}: a comma-separated list of distinct names, each one of "
+                          f"{', '.join(CONTROLLERS)}")
+    return names
+
+
 def run_command(args) -> dict:
     cfg = load_vehicle(args.vehicle)
     from missions import load_mission
@@ -242,9 +274,43 @@ def run_command(args) -> dict:
         realtime = True
     summary = fly(cfg, mission, backend=backend, controller=args.controller, seed=args.seed, out_dir=args.out,
                   realtime=realtime, progress=None if args.quiet else _progress_printer(), site=args.site_config,
-                  truth=args.truth or "randomized", live=live)
+                  truth=args.truth or "randomized", live=live, trial=args.trial)
     _print_summary(summary)
     return summary
+
+
+def sweep_command(args) -> dict:
+    """Randomized trials per controller (companion/app/sweep.py); writes ``sweep.json``, the
+    table and the figures to the sweep's directory and returns the JSON document."""
+    from companion.app import sweep
+    from missions import load_mission
+
+    cfg = load_vehicle(args.vehicle)
+    mission = load_mission(args.mission, vehicle=cfg)
+    plan = sweep.SweepPlan(cfg=cfg, mission=mission, controllers=parse_controllers("--controllers", args.controllers),
+                           trials=args.trials, seed=args.seed, truth=args.truth or "randomized")
+    engine_name = args.engine or ("dask" if args.dask else "processes")
+    if args.dask and engine_name != "dask":
+        raise ConfigError(f"--dask = {args.dask!r}: names a Dask scheduler, so --engine must be dask (got {engine_name})")
+    address = sweep.dask_address("--dask", args.dask) if args.dask else None
+    workers = args.workers if args.workers is not None else sweep.default_workers()
+    out = prepare_output_dir("--out", args.out if args.out is not None else
+                             RUNS_DIR / f"sweep-{mission.id.replace(':', '-')}-seed{args.seed}")
+    bar = sweep.SweepProgressBar() if not args.quiet else None
+    try:
+        with sweep.engine_for(engine_name, workers, address) as engine:
+            result = sweep.run_sweep(plan, engine, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    paper = _paper_rows(mission.id)
+    table = sweep.sweep_table(result, paper)
+    result["figures"] = [str(p) for p in sweep.sweep_figures(result, out, paper)]
+    (out / sweep.TABLE_FILE).write_text(table, encoding="utf-8")
+    (out / sweep.SWEEP_FILE).write_text(dumps_json_safe(result, indent=2), encoding="utf-8")
+    print(table, end="")
+    print(f"{result['sim_time_s']:.0f} s simulated in {result['wall_time_s']:.0f} s · sweep directory: {out}")
+    return result
 
 
 def compare_command(args) -> dict:
@@ -252,10 +318,7 @@ def compare_command(args) -> dict:
     from missions import load_mission
 
     mission = load_mission(args.mission, vehicle=cfg)
-    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    unknown = [c for c in controllers if c not in ("adaptive", "asmc", "pid")]
-    if unknown or not controllers:
-        raise ConfigError(f"--controllers = {args.controllers!r}: each must be one of adaptive, asmc, pid")
+    controllers = parse_controllers("--controllers", args.controllers)
     base = args.out or RUNS_DIR / f"compare-{mission.id.replace(':', '-')}-seed{args.seed}"
     grasp_expected = any(step.kind == "wait_grasp" for step in mission.steps)
     flights = {}

@@ -47,7 +47,7 @@ class Backend:
         kinds = [kind for _, kind, _ in plant.events]
         offset = float(plant.gripper.trigger_offset_m)
         landed = np.asarray(plant.landed_enu_m, dtype=float)
-        return {"held": "closed_holding" in kinds,
+        return {"held": "closed_holding" in kinds, "broke_away": "broke_away" in kinds,
                 "offset_mm": round(1000.0 * offset, 1) if np.isfinite(offset) else None,
                 "object_landed_enu_m": landed.round(3).tolist() if np.all(np.isfinite(landed)) else None}
 
@@ -75,6 +75,27 @@ def sim_backend(cfg: VehicleConfig, mission, seed: int, realtime: bool = False, 
                   spool=SimSpool(world))
     return Backend("sim", ports, truth=lambda: (world.plant.chi.copy(), world.plant.dchi.copy()), world=world,
                    vehicle_truth=world.truth)
+
+
+def mission_window_s(mission) -> tuple[float, float]:
+    """The world times a randomized trial's mocap dropouts may start in: from the start to the
+    mission's nominal end (the sum of its steps' durations; waits that end at once count 0)."""
+    return 0.0, float(sum(getattr(step, "duration_s", 0.0) or 0.0 for step in mission.steps))
+
+
+def trial_conditions(cfg: VehicleConfig, mission, seed: int, truth: str = "randomized"):
+    """Randomized trial ``seed`` of ``mission`` (``sim.trials.TrialConditions``)."""
+    from sim.trials import draw_trial
+
+    return draw_trial(cfg, scene_for(mission), seed, truth=truth, window_s=mission_window_s(mission))
+
+
+def trial_backend(cfg: VehicleConfig, mission, conditions, realtime: bool = False) -> Backend:
+    """The in-process simulator flying one randomized trial (:func:`trial_conditions`)."""
+    from sim.trials import trial_world
+
+    world = trial_world(cfg, scene_for(mission), conditions)
+    return sim_backend(cfg, mission, conditions.seed, realtime, world=world)
 
 
 CONTROL_SWITCH_INTERVAL_S = 0.0005  # ASM: a tenth of the 200 Hz period

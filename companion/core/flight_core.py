@@ -72,6 +72,17 @@ class ReferenceSource(Protocol):
     def release_done(self) -> None: ...
 
 
+class OutcomeKind(enum.Enum):
+    """How a flight ended, for decisions (a sweep's failure kinds); ``outcome`` is its text."""
+
+    COMPLETED = "completed"
+    FAILSAFE_LAND = "failsafe_land"  # the fault that set it is ``outcome_fault``
+    AUTOPILOT_DISARMED = "autopilot_disarmed"
+    LANDED_EARLY = "landed_early"
+    GRASP_TIMEOUT = "grasp_timeout"
+    TAKEOVER = "takeover"
+
+
 class AutopilotRequest(enum.Enum):
     """What the core asks of the autopilot. The session sends LAND before the tick's setpoint
     and DISARM after every other command."""
@@ -196,6 +207,8 @@ class _Flight:
         self.hover_thrust_imu_t_s = -math.inf  # the IMU sample departure 4 fused last
         self.track_counts = (0, 0)  # (tracks lost, re-acquired) already reported
         self.outcome = "completed"
+        self.outcome_kind = OutcomeKind.COMPLETED
+        self.outcome_fault: FaultKind | None = None  # the fault of a FAILSAFE_LAND outcome
         self.grasp: dict = {"triggered": False, "t_s": None, "offset_mm": None, "held": False, "released_t_s": None}
         self.running = True
         self.events: list[Event] = []  # this step's
@@ -226,9 +239,10 @@ class _Flight:
     def event(self, t_s: float, kind: str, detail: dict) -> None:
         self.events.append(Event(t_s, kind, detail))
 
-    def note_outcome(self, why: str) -> None:
-        if self.outcome == "completed":
-            self.outcome = why
+    def note_outcome(self, kind: OutcomeKind, why: str, fault: FaultKind | None = None) -> None:
+        """The first reason the flight did not complete is its outcome."""
+        if self.outcome_kind is OutcomeKind.COMPLETED:
+            self.outcome, self.outcome_kind, self.outcome_fault = why, kind, fault
 
     def current_reference(self) -> Reference:
         if self.sequencer is not None:
@@ -253,7 +267,7 @@ class _Flight:
         self._note_mocap_track(t_s)
         requests: list[AutopilotRequest] = []
         if tel is not None and not tel.armed:
-            self.note_outcome("disarmed by the autopilot")
+            self.note_outcome(OutcomeKind.AUTOPILOT_DISARMED, "disarmed by the autopilot")
             self.event(t_s, "disarmed", {"by": "autopilot"})
             self.running = False
             return None, requests, forward
@@ -270,7 +284,9 @@ class _Flight:
         if state is not previous:
             self.event(t_s, "failsafe", {"state": state.value, "reason": self.failsafe.reason})
             if state is Failsafe.LAND:
-                self.note_outcome(f"failsafe land: {self.failsafe.reason}")
+                cause = self.failsafe.cause
+                self.note_outcome(OutcomeKind.FAILSAFE_LAND, f"failsafe land: {self.failsafe.reason}",
+                                  cause.kind if cause is not None else None)
 
         band_closed = inputs.spool.band_closed if inputs.spool is not None else None
         if state is Failsafe.NOMINAL and self.sequencer is not None:
@@ -308,7 +324,7 @@ class _Flight:
             self.failsafe.landed(t_s)
             self.event(t_s, "disarmed", {"by": "companion"})
             if self.sequencer is not None and not self.sequencer.finished:
-                self.note_outcome("landed before the mission ended")
+                self.note_outcome(OutcomeKind.LANDED_EARLY, "landed before the mission ended")
             self.running = False
 
     def hover_thrust_norm(self, inputs: CoreInputs) -> float | None:
@@ -440,7 +456,7 @@ class _Flight:
         if action == "release_start":
             self.release = OpeningRoutine(self.cfg.gripper)
         elif action == "grasp_timeout_abort":
-            self.note_outcome("aborted: no grasp within the timeout")
+            self.note_outcome(OutcomeKind.GRASP_TIMEOUT, "aborted: no grasp within the timeout")
         elif action == "grasped":
             self.grasp.update(triggered=True, t_s=t_s, held=True)
 
@@ -528,7 +544,7 @@ class FlightCore:
         flight = self.flight
         flight.rest_z_m = 0.0 if math.isnan(flight.rest_z_m) else flight.rest_z_m
         flight.failsafe.land_now(t_s, safety.Fault(FaultKind.TAKEOVER, detail="takeover after restart"))
-        flight.outcome = "takeover: landed"
+        flight.outcome, flight.outcome_kind = "takeover: landed", OutcomeKind.TAKEOVER
         flight.autopilot_landing = True
         flight.land_requested_t_s = t_s
         why = ("the autopilot is already landing: watch it down" if mode is FlightMode.LAND
@@ -541,7 +557,7 @@ class FlightCore:
 
     def nothing_to_take_over(self, t_s: float) -> None:
         """A takeover whose vehicle touched down and disarmed before this flight looked."""
-        self.flight.outcome = "takeover: already on the ground"
+        self.flight.outcome, self.flight.outcome_kind = "takeover: already on the ground", OutcomeKind.TAKEOVER
         self.flight.event(t_s, "takeover", {"why": "the vehicle is disarmed: nothing to land"})
 
     def take_events(self) -> tuple[Event, ...]:
@@ -616,5 +632,6 @@ class FlightCore:
         return results[0] if self.batch_size is None else results
 
 
-__all__ = ["AutopilotRequest", "CoreInputs", "CoreOutputs", "FlightCore", "MocapRelay", "ReferenceSource", "TickRow",
+__all__ = ["AutopilotRequest", "CoreInputs", "CoreOutputs", "FlightCore", "MocapRelay", "OutcomeKind", "ReferenceSource",
+           "TickRow",
            "hold_here", "lane_of", "takeover_requests"]

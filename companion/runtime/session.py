@@ -58,6 +58,8 @@ class Ports:
 @dataclass
 class RunResult:
     outcome: str  # "completed", or what ended the mission
+    outcome_kind: str  # companion.core.flight_core.OutcomeKind's value
+    outcome_fault: str | None  # the FaultKind value of a failsafe_land outcome
     sim_time_s: float
     loop: LoopStats
     rms: dict[str, float]
@@ -312,7 +314,9 @@ class FlightSession:
         tracked = np.array(self._rows_tracked, dtype=bool)
         flight = self.core.flight
         return RunResult(
-            outcome=flight.outcome, sim_time_s=self._last_t_s, loop=stats,
+            outcome=flight.outcome, outcome_kind=flight.outcome_kind.value,
+            outcome_fault=flight.outcome_fault.value if flight.outcome_fault is not None else None,
+            sim_time_s=self._last_t_s, loop=stats,
             rms=rms_per_dof(chi, ref, tracked) if tracked.any() else {},
             grasp=dict(flight.grasp), events=self.events, t_s=np.array(self._rows_t), chi=chi, chi_ref=ref,
             chi_true=np.array(self._rows_true) if self._rows_true else None, tracked=tracked,

@@ -60,6 +60,17 @@ def test_a_mission_that_is_not_utf8_or_a_directory(in_tmp, capsys):
     (["run", "pick-and-place", "--backend", "hardware", "--truth", "nominal"], "--truth = 'nominal'"),
     (["run", "pick-and-place", "--backend", "sim", "--live", "host:port"], "--live = 'host:port'"),
     (["run", "pick-and-place", "--backend", "sim", "--live", "::1:8765"], "IPv6 host goes in brackets"),
+    (["run", "pick-and-place", "--trial", "-3"], "--trial = -3"),
+    (["run", "pick-and-place", "--trial", "7", "--backend", "emulated"], "--trial = 7"),
+    (["run", "pick-and-place", "--trial", "7", "--truth", "my-truth.toml"], "--truth = 'my-truth.toml'"),
+    (["sweep", "pick-and-place", "--trials", "0"], "--trials = 0"),
+    (["sweep", "pick-and-place", "--workers", "0"], "--workers = 0"),
+    (["sweep", "pick-and-place", "--controllers", "adaptive,lqr"], "--controllers = 'adaptive,lqr'"),
+    (["sweep", "pick-and-place", "--controllers", "pid,pid"], "--controllers = 'pid,pid'"),
+    (["sweep", "pick-and-place", "--dask", "tcp://10.0.0.5:8786", "--engine", "processes"], "--dask"),
+    (["sweep", "pick-and-place", "--dask", "tcp://10.0.0.5"], "--dask = 'tcp://10.0.0.5'"),
+    (["sweep", "pick-and-place", "--dask", "http://10.0.0.5:8786"], "--dask = 'http://10.0.0.5:8786'"),
+    (["sweep", "pick-and-place", "--seed", "-1"], "--seed = -1"),
 ])
 def test_every_flag_is_checked_on_every_backend(in_tmp, capsys, argv, field):
     line = one_error_line(capsys, main(argv), 2)

@@ -1,0 +1,442 @@
+"""``aerograsp sweep``: how often each controller grasps, over many randomized trials.
+
+Trial k of a sweep of seed S flies the mission on the simulator under the conditions its own seed
+draws (``sim/trials.py``: the true vehicle, where the object lies and what it weighs, draught and
+gusts, mocap latency and dropouts), through the same flight session that ``aerograsp run`` flies,
+without a log. ``aerograsp run MISSION --trial SEED`` flies the same trial alone, with its log and
+figures, and gives the same result.
+
+A trial **succeeds** when the mission completed, the object was really held (the simulator's
+truth, not the band switch), and it was released over the mission's ``[tray]``: its landing
+point lies inside the tray's outline (a mission without a tray: released at all). Anything else
+is a failure of one kind (:class:`TrialFailure`).
+
+Engines: ``processes`` flies chunks of trials on local worker processes; ``dask`` sends the same
+chunks to a Dask cluster as tasks — a local one on loopback, or the one ``--dask ADDRESS`` names.
+Each trial depends on its seed alone and the results are put back in trial order, so every
+engine and every number of workers gives the same per-trial results.
+
+Per controller the summary gives the success rate with its Wilson 95 % interval, the failure
+kinds with their counts, and the median and 95th percentile of each RMS column over the trials
+that flew the tracked window.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import enum
+import logging
+import math
+import multiprocessing
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator, Mapping, Sequence
+
+import numpy as np
+
+from companion.config import VehicleConfig
+from companion.core.flight_core import OutcomeKind
+from companion.core.metrics import DOF_KEYS
+from companion.errors import AerograspError, ConfigError, field_error
+from companion.runtime.session import FlightSession
+from missions import Mission
+
+ENGINES = ("processes", "dask")
+WILSON_Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
+CHUNKS_PER_WORKER = 4  # a few chunks per worker keep the progress bar moving and the workers busy to the end
+MAX_TRIALS = 100_000
+MAX_WORKERS = 1024
+DASK_SCHEMES = ("tcp://", "tls://")
+DASK_CONNECT_TIMEOUT_S = 10.0  # ASM: a scheduler on the lab network answers well within this
+SWEEP_FILE = "sweep.json"
+TABLE_FILE = "sweep_table.txt"
+
+
+class TrialFailure(enum.Enum):
+    """Why a trial did not succeed (the JSON's ``failures`` keys; a failsafe landing adds its fault)."""
+
+    FAILSAFE_LAND = "failsafe_land"
+    AUTOPILOT_DISARMED = "autopilot_disarmed"
+    LANDED_EARLY = "landed_early"
+    GRASP_TIMEOUT = "grasp_timeout"
+    NOT_HELD = "not_held"  # the band closed without the object
+    DROPPED = "dropped"  # held, then the payload broke away in flight
+    NOT_RELEASED = "not_released"  # still held (or nowhere to be found) when the flight ended
+    MISSED_TRAY = "missed_tray"  # released, landed outside the tray
+    ERROR = "error"  # the trial could not fly (its message is in the trial's ``error``)
+
+
+_OUTCOME_FAILURES = {OutcomeKind.FAILSAFE_LAND: TrialFailure.FAILSAFE_LAND,
+                     OutcomeKind.AUTOPILOT_DISARMED: TrialFailure.AUTOPILOT_DISARMED,
+                     OutcomeKind.LANDED_EARLY: TrialFailure.LANDED_EARLY,
+                     OutcomeKind.GRASP_TIMEOUT: TrialFailure.GRASP_TIMEOUT}
+
+
+def failure_key(failure: TrialFailure, fault: str | None) -> str:
+    """The ``failures`` key: the kind, and a failsafe landing's fault (``failsafe_land:pose_lost``)."""
+    if failure is TrialFailure.FAILSAFE_LAND and fault:
+        return f"{failure.value}:{fault.replace(' ', '_')}"
+    return failure.value
+
+
+def classify(outcome_kind: str, grasp: Mapping, tray, grasp_expected: bool) -> TrialFailure | None:
+    """A finished trial's failure, None for a success (see the module docstring)."""
+    kind = OutcomeKind(outcome_kind)
+    if kind is not OutcomeKind.COMPLETED:
+        return _OUTCOME_FAILURES.get(kind, TrialFailure.LANDED_EARLY)
+    if not grasp_expected:
+        return None
+    if not grasp.get("held"):
+        return TrialFailure.NOT_HELD
+    if grasp.get("broke_away"):
+        return TrialFailure.DROPPED
+    landed = grasp.get("object_landed_enu_m")
+    if grasp.get("released_t_s") is None or landed is None:
+        return TrialFailure.NOT_RELEASED
+    if tray is not None and not tray.holds(landed):
+        return TrialFailure.MISSED_TRAY
+    return None
+
+
+def trial_seed(sweep_seed: int, index: int) -> int:
+    """Trial ``index``'s own seed in the sweep of ``sweep_seed``: the same whatever the sweep's size."""
+    for name, value in (("--seed", sweep_seed), ("trial index", index)):
+        if value < 0:
+            raise field_error(name, value, "must be an integer ≥ 0")
+    return int(np.random.SeedSequence([int(sweep_seed), int(index)]).generate_state(1, np.uint32)[0])
+
+
+def wilson95(successes: int, trials: int) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion at 95 %."""
+    if trials <= 0:
+        return (math.nan, math.nan)
+    z2, p = WILSON_Z95 ** 2, successes / trials
+    centre = (p + z2 / (2 * trials)) / (1 + z2 / trials)
+    half = WILSON_Z95 * math.sqrt(p * (1 - p) / trials + z2 / (4 * trials * trials)) / (1 + z2 / trials)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@dataclass(frozen=True)
+class SweepPlan:
+    """What to fly: everything a worker needs to fly any trial of the sweep. It carries the
+    vehicle and the mission themselves (they pickle), so a worker on another machine needs the
+    same aerograsp version and no files."""
+
+    cfg: VehicleConfig
+    mission: Mission
+    controllers: tuple[str, ...]
+    trials: int
+    seed: int
+    truth: str = "randomized"
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.trials <= MAX_TRIALS:
+            raise field_error("--trials", self.trials, f"must be an integer within [1, {MAX_TRIALS}]")
+
+
+def grasp_expected(mission) -> bool:
+    return any(step.kind == "wait_grasp" for step in mission.steps)
+
+
+def trial_record(*, controller: str, index: int, seed: int, outcome: str, outcome_kind: str,
+                 outcome_fault: str | None, grasp: Mapping, rms: Mapping[str, float], sim_time_s: float,
+                 truth: Mapping, mission, error: str | None = None) -> dict:
+    """One trial's result as the sweep's JSON keeps it (``error``: why it could not fly)."""
+    failure = TrialFailure.ERROR if error is not None else \
+        classify(outcome_kind, grasp, mission.tray, grasp_expected(mission))
+    landed = grasp.get("object_landed_enu_m")
+    extra = {"error": error} if error is not None else {}
+    return {"controller": controller, "index": index, "seed": seed, "outcome": outcome, "outcome_kind": outcome_kind,
+            "held": bool(grasp.get("held")), "in_tray": bool(landed is not None and mission.tray is not None
+                                                             and mission.tray.holds(landed)),
+            "success": failure is None, "failure": None if failure is None else failure_key(failure, outcome_fault),
+            "grasp_t_s": grasp.get("t_s"), "released_t_s": grasp.get("released_t_s"), "object_landed_enu_m": landed,
+            "sim_time_s": sim_time_s, "rms": {key: float(rms.get(key, math.nan)) for key in DOF_KEYS}, "truth": dict(truth),
+            **extra}
+
+
+def fly_trial(plan: SweepPlan, controller: str, index: int) -> dict:
+    """Trial ``index`` of ``plan`` for ``controller``, flown to the end in lockstep."""
+    from companion.app.wiring import trial_backend, trial_conditions
+
+    cfg, mission = plan.cfg, plan.mission
+    seed = trial_seed(plan.seed, index)
+    conditions = trial_conditions(cfg, mission, seed, plan.truth)
+    truth = conditions.summary(cfg)
+    try:
+        backend = trial_backend(cfg, mission, conditions)
+        result = asyncio.run(FlightSession(cfg, mission, backend.ports, controller=controller).run())
+    except AerograspError as exc:  # a trial that cannot fly is counted, and the sweep goes on
+        return trial_record(controller=controller, index=index, seed=seed, outcome=f"error: {exc}",
+                            outcome_kind=OutcomeKind.COMPLETED.value, outcome_fault=None, grasp={}, rms={},
+                            sim_time_s=math.nan, truth=truth, mission=mission, error=f"{type(exc).__name__}: {exc}")
+    return trial_record(controller=controller, index=index, seed=seed, outcome=result.outcome,
+                        outcome_kind=result.outcome_kind, outcome_fault=result.outcome_fault,
+                        grasp={**result.grasp, **backend.grasp_truth()}, rms=result.rms, sim_time_s=result.sim_time_s,
+                        truth=truth, mission=mission)
+
+
+def fly_chunk(plan: SweepPlan, controller: str, indices: Sequence[int]) -> list[dict]:
+    """A worker's task: several trials, one after another."""
+    return [fly_trial(plan, controller, index) for index in indices]
+
+
+def chunks(trials: int, workers: int) -> list[tuple[int, ...]]:
+    """The trial indices split into contiguous chunks, a few per worker."""
+    count = max(1, min(trials, workers * CHUNKS_PER_WORKER))
+    bounds = np.linspace(0, trials, count + 1).round().astype(int)
+    return [tuple(range(a, b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+# --- engines -------------------------------------------------------------------------------------
+
+class ProcessEngine:
+    """Chunks on ``workers`` local processes (spawned: a worker starts from a clean interpreter)."""
+
+    name = "processes"
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self.address = None
+        self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers,
+                                                            mp_context=multiprocessing.get_context("spawn"))
+
+    def run(self, plan: SweepPlan, controller: str, work: Sequence[Sequence[int]]) -> Iterator[list[dict]]:
+        futures = [self._pool.submit(fly_chunk, plan, controller, indices) for indices in work]
+        try:
+            for future in concurrent.futures.as_completed(futures):
+                yield future.result()
+        finally:
+            for future in futures:
+                future.cancel()  # no-op on those done
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class DaskEngine:
+    """Chunks as tasks on a Dask cluster: the one at ``address``, or a local one of ``workers``
+    single-threaded worker processes listening on loopback only."""
+
+    name = "dask"
+
+    def __init__(self, workers: int, address: str | None = None):
+        try:
+            from dask.distributed import Client, LocalCluster
+        except ImportError:
+            raise ConfigError("--engine dask: Dask is not installed (pip install 'aerograsp[dask]')") from None
+        self.workers = workers
+        self._cluster = None
+        logging.getLogger("distributed").setLevel(logging.WARNING)  # its start-up notices are not the sweep's
+        if address is None:
+            # loopback only, every port (the scheduler's web routes too) picked free by the system
+            self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                         scheduler_port=0, dashboard_address="127.0.0.1:0",
+                                         silence_logs=logging.WARNING)
+            self._client = Client(self._cluster)
+        else:
+            try:
+                self._client = Client(address, timeout=DASK_CONNECT_TIMEOUT_S)
+            except (OSError, TimeoutError) as exc:
+                raise ConfigError(f"--dask = {address!r}: no Dask scheduler answered ({exc})") from None
+            self.workers = len(self._client.scheduler_info().get("workers", {})) or workers
+        self.address = self._client.scheduler.address
+
+    def run(self, plan: SweepPlan, controller: str, work: Sequence[Sequence[int]]) -> Iterator[list[dict]]:
+        from dask.distributed import as_completed
+
+        futures = self._client.map(fly_chunk, [plan] * len(work), [controller] * len(work), list(work), pure=False)
+        try:
+            for future in as_completed(futures):
+                yield future.result()
+        finally:
+            self._client.cancel([f for f in futures if not f.done()])
+
+    def close(self) -> None:
+        self._client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+
+def dask_address(flag: str, value: str) -> str:
+    """A scheduler address as ``tcp://HOST:PORT`` (``HOST:PORT`` means tcp)."""
+    text = value.strip()
+    if not any(text.startswith(s) for s in DASK_SCHEMES):
+        if "://" in text:
+            raise field_error(flag, value, f"must be a Dask scheduler address, {' or '.join(DASK_SCHEMES)}HOST:PORT")
+        text = "tcp://" + text
+    host, sep, port = text.split("://", 1)[1].rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise field_error(flag, value, "must be HOST:PORT with a port within [1, 65535], e.g. tcp://10.0.0.5:8786")
+    return text
+
+
+def open_engine(name: str, workers: int, address: str | None = None):
+    if name == "processes":
+        return ProcessEngine(workers)
+    if name == "dask":
+        return DaskEngine(workers, address)
+    raise field_error("--engine", name, f"must be one of {', '.join(ENGINES)}")
+
+
+# --- the sweep -----------------------------------------------------------------------------------
+
+def summarize_controller(records: Sequence[dict]) -> dict:
+    """Success, its interval, failure counts and the RMS medians and 95th percentiles of one controller."""
+    trials = len(records)
+    success = sum(1 for r in records if r["success"])
+    failures: dict[str, int] = {}
+    for r in records:
+        if r["failure"] is not None:
+            failures[r["failure"]] = failures.get(r["failure"], 0) + 1
+    rms = {}
+    for key in DOF_KEYS:
+        values = np.array([r["rms"][key] for r in records], dtype=float)
+        values = values[np.isfinite(values)]
+        rms[key] = {"median": float(np.median(values)) if values.size else math.nan,
+                    "p95": float(np.percentile(values, 95)) if values.size else math.nan, "trials": int(values.size)}
+    return {"trials": trials, "success": success, "success_rate": success / trials if trials else math.nan,
+            "wilson95": list(wilson95(success, trials)), "failures": dict(sorted(failures.items())), "rms": rms}
+
+
+Progress = Callable[[str, int, int, int], None]  # (controller, done, successes, trials)
+
+
+def run_sweep(plan: SweepPlan, engine, progress: Progress | None = None) -> dict:
+    """Fly every trial of ``plan`` on ``engine``; the sweep's JSON document."""
+    mission = plan.mission
+    wall0 = time.monotonic()
+    work = chunks(plan.trials, engine.workers)
+    everything: list[dict] = []
+    controllers = {}
+    for controller in plan.controllers:
+        records: list[dict] = []
+        if progress is not None:
+            progress(controller, 0, 0, plan.trials)
+        for done in engine.run(plan, controller, work):
+            records.extend(done)
+            if progress is not None:
+                progress(controller, len(records), sum(r["success"] for r in records), plan.trials)
+        records.sort(key=lambda r: r["index"])
+        controllers[controller] = summarize_controller(records)
+        everything.extend(records)
+    return {"mission": mission.id, "truth": plan.truth, "seed": plan.seed, "engine": engine.name,
+            "workers": engine.workers, "dask_address": engine.address,
+            "wall_time_s": time.monotonic() - wall0,
+            "sim_time_s": float(np.nansum([r["sim_time_s"] for r in everything])),
+            "trials_per_controller": plan.trials, "controllers": controllers, "trials": everything}
+
+
+class SweepProgressBar:
+    """One tqdm bar per controller over its trials, with the running success rate."""
+
+    def __init__(self, stream=None):
+        self._stream = stream or sys.stderr
+        self._bars: dict[str, object] = {}
+
+    def __call__(self, controller: str, done: int, successes: int, trials: int) -> None:
+        from tqdm import tqdm
+
+        bar = self._bars.get(controller)
+        if bar is None:
+            bar = self._bars[controller] = tqdm(total=trials, desc=f"{controller:>8s}", unit="trial", file=self._stream,
+                                                mininterval=0.2, dynamic_ncols=False, leave=True)
+        bar.update(done - bar.n)
+        if done:
+            bar.set_postfix_str(f"success {successes}/{done} ({100.0 * successes / done:.1f} %)", refresh=True)
+
+    def close(self) -> None:
+        for bar in self._bars.values():
+            bar.close()
+
+
+def sweep_table(result: Mapping, paper: Mapping[str, Mapping[str, float]] | None = None) -> str:
+    """The sweep's table for people: success with interval and failures, then RMS median / p95."""
+    lines = [f"sweep {result['mission']} · {result['trials_per_controller']} trials per controller · truth "
+             f"{result['truth']} · seed {result['seed']} · engine {result['engine']} ({result['workers']} workers)",
+             f"{'controller':<12s}{'trials':>7s}{'success':>9s}{'rate':>9s}   Wilson 95 %"]
+    for name, c in result["controllers"].items():
+        lo, hi = c["wilson95"]
+        lines.append(f"{name:<12s}{c['trials']:>7d}{c['success']:>9d}{100 * c['success_rate']:>8.1f} %"
+                     f"   [{100 * lo:.1f}, {100 * hi:.1f}] %")
+    for name, c in result["controllers"].items():
+        failures = ", ".join(f"{kind} {n}" for kind, n in c["failures"].items()) or "none"
+        lines.append(f"failures, {name}: {failures}")
+    header = "".join(f"{key:>14s}" for key in DOF_KEYS)
+    lines.append(f"RMS over the trials that flew the tracked window, median / p95:\n{'':<12s}{header}")
+    for name, c in result["controllers"].items():
+        cells = "".join(f"{_cell(c['rms'][key]['median'], key)}/{_cell(c['rms'][key]['p95'], key)}".rjust(14)
+                        for key in DOF_KEYS)
+        lines.append(f"{name:<12s}{cells}")
+    for name, row in (paper or {}).items():
+        lines.append(f"{'paper ' + name:<12s}" + "".join(f"{_cell(row[key], key):>14s}" for key in DOF_KEYS))
+    return "\n".join(lines) + "\n"
+
+
+def _cell(value: float, key: str) -> str:
+    if value is None or not math.isfinite(value):
+        return "—"
+    return f"{value:.3f}" if key.endswith("_m") else f"{value:.2f}"
+
+
+def sweep_figures(result: Mapping, out_dir: Path, paper: Mapping[str, Mapping[str, float]] | None = None) -> list[Path]:
+    """``success_rate.png`` (per controller, with the Wilson intervals) and ``rms_distributions.png``
+    (each RMS column's spread over the trials, per controller, beside the paper's values)."""
+    from matplotlib.figure import Figure
+
+    from companion.app.report import save_png
+
+    names = list(result["controllers"])
+    fig = Figure(figsize=(1.6 + 1.2 * len(names), 3.6))
+    ax = fig.add_subplot()
+    rates = [100 * result["controllers"][n]["success_rate"] for n in names]
+    lo = [rates[i] - 100 * result["controllers"][n]["wilson95"][0] for i, n in enumerate(names)]
+    hi = [100 * result["controllers"][n]["wilson95"][1] - rates[i] for i, n in enumerate(names)]
+    ax.bar(names, rates, color="#8fb3d9", yerr=[lo, hi], capsize=6)
+    for i, n in enumerate(names):
+        c = result["controllers"][n]
+        ax.annotate(f"{c['success']}/{c['trials']}", (i, rates[i]), ha="center", va="bottom", fontsize=8,
+                    xytext=(0, 3), textcoords="offset points")
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success, % (Wilson 95 %)")
+    ax.set_title(f"{result['mission']}: {result['trials_per_controller']} trials, truth {result['truth']}", fontsize=9)
+    paths = [save_png(fig, out_dir / "success_rate.png")]
+
+    fig = Figure(figsize=(13, 6))
+    axes = fig.subplots(2, 4).ravel()
+    records = result["trials"]
+    for ax, key in zip(axes, DOF_KEYS):
+        data = [[r["rms"][key] for r in records if r["controller"] == n and r["rms"][key] is not None
+                 and math.isfinite(r["rms"][key])] for n in names]
+        shown = [i for i, d in enumerate(data) if d]
+        if shown:
+            ax.boxplot([data[i] for i in shown], positions=[i + 1 for i in shown], whis=(5, 95), showfliers=True,
+                       flierprops={"markersize": 2})
+        for k, (row_name, row) in enumerate((paper or {}).items()):
+            ax.axhline(row[key], color=f"C{k + 1}", linestyle="--", linewidth=1, label=f"paper {row_name}")
+        ax.set_xticks(range(1, len(names) + 1), names, fontsize=8)
+        ax.set_title(key, fontsize=9)
+    if paper:
+        axes[0].legend(fontsize=7)
+    fig.suptitle(f"{result['mission']}: RMS per trial (box: quartiles, whiskers 5–95 %)", fontsize=10)
+    paths.append(save_png(fig, out_dir / "rms_distributions.png"))
+    return paths
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
+@contextlib.contextmanager
+def engine_for(name: str, workers: int, address: str | None):
+    engine = open_engine(name, workers, address)
+    try:
+        yield engine
+    finally:
+        engine.close()
+

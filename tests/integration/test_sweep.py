@@ -1,0 +1,74 @@
+"""``aerograsp sweep`` end to end: the same trials on local processes and on a two-worker Dask
+cluster on loopback give exactly the same per-trial results, and ``aerograsp run --trial SEED``
+flies any of them alone to the same result, with its log and figures."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from companion.app.cli import main
+from companion.app.sweep import trial_seed
+from companion.core.metrics import DOF_KEYS
+
+TRIALS = 2
+SWEEP_ARGS = ["sweep", "pick-and-place", "--trials", str(TRIALS), "--controllers", "adaptive", "--seed", "11",
+              "--workers", "2", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def sweeps(tmp_path_factory):
+    out = {}
+    for engine in ("processes", "dask"):
+        base = tmp_path_factory.mktemp(engine)
+        code = main([*SWEEP_ARGS, "--engine", engine, "--out", str(base / "sweep"), "--json", str(base / "sweep.json")])
+        assert code == 0
+        out[engine] = (json.loads((base / "sweep.json").read_text()), base / "sweep")
+    return out
+
+
+def test_the_sweep_json_holds_every_key_the_issue_names(sweeps):
+    result, directory = sweeps["processes"]
+    assert {"mission", "truth", "seed", "engine", "wall_time_s", "sim_time_s", "controllers", "trials"} <= result.keys()
+    assert (result["mission"], result["truth"], result["seed"], result["engine"]) == ("pick-and-place", "randomized",
+                                                                                     11, "processes")
+    summary = result["controllers"]["adaptive"]
+    assert {"trials", "success", "success_rate", "wilson95", "failures", "rms"} <= summary.keys()
+    assert summary["trials"] == TRIALS and set(summary["rms"]) == set(DOF_KEYS)
+    assert summary["success"] == sum(t["success"] for t in result["trials"])
+    assert sum(summary["failures"].values()) == TRIALS - summary["success"]
+    assert result["sim_time_s"] == pytest.approx(sum(t["sim_time_s"] for t in result["trials"]))
+    for k, trial in enumerate(result["trials"]):
+        assert trial["seed"] == trial_seed(11, k) and trial["index"] == k
+        assert {"controller", "seed", "outcome", "held", "success", "rms", "truth"} <= trial.keys()
+        assert trial["truth"]["seed"] == trial["seed"] and len(trial["truth"]["object_offset_mm"]) == 1
+        assert trial["success"] == (trial["failure"] is None)
+        assert trial["success"] == (trial["outcome_kind"] == "completed" and trial["held"] and trial["in_tray"])
+    for name in ("sweep.json", "sweep_table.txt", "success_rate.png", "rms_distributions.png"):
+        assert (directory / name).stat().st_size > 0
+    assert "Wilson 95 %" in (directory / "sweep_table.txt").read_text()
+
+
+def test_processes_and_a_loopback_dask_cluster_agree_trial_by_trial(sweeps):
+    by_processes, _ = sweeps["processes"]
+    by_dask, _ = sweeps["dask"]
+    assert by_dask["engine"] == "dask" and by_dask["dask_address"].startswith("tcp://127.0.0.1:")
+    assert by_dask["trials"] == by_processes["trials"]  # every figure of every trial, exactly
+    assert by_dask["controllers"] == by_processes["controllers"]
+
+
+def test_run_trial_flies_a_sweep_trial_alone_to_the_same_result(sweeps, tmp_path):
+    trial = sweeps["processes"][0]["trials"][1]
+    code = main(["run", "pick-and-place", "--trial", str(trial["seed"]), "--quiet", "--out", str(tmp_path / "run"),
+                 "--json", str(tmp_path / "run.json")])
+    summary = json.loads((tmp_path / "run.json").read_text())
+    assert code == (0 if summary["outcome"] == "completed" else 6)
+    assert summary["seed"] == trial["seed"] and summary["outcome"] == trial["outcome"]
+    assert summary["grasp"]["t_s"] == trial["grasp_t_s"] and summary["grasp"]["released_t_s"] == trial["released_t_s"]
+    assert summary["grasp"]["held"] == trial["held"]
+    assert summary["grasp"]["object_landed_enu_m"] == trial["object_landed_enu_m"]
+    assert summary["rms"] == trial["rms"]  # bit for bit: the same flight, with a log
+    assert summary["trial"]["success"] == trial["success"] and summary["trial"]["failure"] == trial["failure"]
+    assert {k: v for k, v in summary["trial"].items() if k not in ("success", "failure")} == trial["truth"]
+    assert (tmp_path / "run" / "flight.mcap").stat().st_size > 0 and (tmp_path / "run" / "errors_position.png").exists()
