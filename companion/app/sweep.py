@@ -48,7 +48,7 @@ from missions import Mission
 
 ENGINES = ("processes", "dask")
 WILSON_Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
-CHUNKS_PER_WORKER = 4  # a few chunks per worker keep the progress bar moving and the workers busy to the end
+CHUNKS_PER_WORKER = 64  # many small chunks per worker keep the progress bar moving and every worker busy to the end
 MAX_TRIALS = 100_000
 MAX_WORKERS = 1024
 DASK_SCHEMES = ("tcp://", "tls://")

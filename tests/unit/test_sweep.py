@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from companion.app.sweep import (TrialFailure, chunks, classify, dask_address, failure_key, summarize_controller,
-                                 trial_seed, wilson95)
+from companion.app.sweep import (CHUNKS_PER_WORKER, TrialFailure, chunks, classify, dask_address, failure_key,
+                                 summarize_controller, trial_seed, wilson95)
 from companion.app.wiring import mission_window_s, scene_for, trial_conditions
 from companion.config import load_vehicle
 from companion.core.metrics import DOF_KEYS
@@ -123,7 +123,7 @@ def test_chunks_cover_every_trial_once_in_order():
     for trials_n, workers in ((1, 4), (7, 2), (1000, 2), (13, 8)):
         parts = chunks(trials_n, workers)
         assert [k for part in parts for k in part] == list(range(trials_n))
-        assert len(parts) <= workers * 4
+        assert len(parts) <= workers * CHUNKS_PER_WORKER
 
 
 def test_the_controller_summary_counts_failures_and_takes_quantiles_over_finite_rms():
