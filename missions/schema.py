@@ -169,7 +169,8 @@ class LyingObject(MissionObject):
 
 @dataclass(frozen=True, kw_only=True)
 class Tray(Section):
-    """``[tray]``: where a released object should land (drawn in the log's 3D view)."""
+    """``[tray]``: where a released object should land (drawn in the log's 3D view; a sweep's
+    trial succeeds only when the object lands inside it)."""
 
     position_m: tuple[float, ...] = spec(length=2, lo=-MAX_COORD_M, hi=MAX_COORD_M, doc="x, y of its centre, world ENU")
     size_m: tuple[float, ...] = spec((0.40, 0.30), length=2, lo=0.05, hi=5.0, doc="its inside, along and across its heading")
@@ -331,6 +332,11 @@ class Mission:
     @property
     def land_index(self) -> int:
         return len(self.steps) - 1
+
+    @property
+    def expects_grasp(self) -> bool:
+        """The mission waits for a grasp: a flight that holds nothing did not do what it was for."""
+        return any(step.kind == "wait_grasp" for step in self.steps)
 
 
 # --- parsing ---------------------------------------------------------------------------------------

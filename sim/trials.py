@@ -19,7 +19,8 @@ payload             0.1–0.4 kg per object
 draught             a steady horizontal force of 0–0.5 N from any heading
 gusts               standard deviation 0–0.3 N per axis (time constant as the vehicle file's)
 mocap latency       5–20 ms
-mocap dropouts      0–3 windows of 0.1–0.5 s each, starting anywhere in the flight window
+mocap dropouts      0–3 windows of 0.1–0.5 s each, starting anywhere in the mission's nominal span
+                    (timed from the vehicle's arming, when the mission starts)
 ==================  ===========================================================================
 """
 
@@ -47,7 +48,6 @@ GUST_STD_N = (0.0, 0.3)  # ASM
 MOCAP_LATENCY_S = (0.005, 0.020)  # ASM
 MOCAP_DROPOUTS = (0, 3)  # ASM: how many windows, inclusive
 MOCAP_DROPOUT_S = (0.1, 0.5)  # ASM: each window's length
-TRUTH_KINDS = ("randomized", "nominal")
 _CONDITIONS_STREAM = 0x7452  # the draws' generator is seeded with (this, trial seed); the truth has its own stream
 
 
@@ -62,34 +62,31 @@ class TrialConditions:
     draught_n: tuple[float, float, float]  # world ENU
     gust_std_n: float
     mocap_latency_s: float
-    dropouts_s: tuple[tuple[float, float], ...]  # (start, end) of each window, world time
+    dropouts_s: tuple[tuple[float, float], ...]  # (start, end) of each window, seconds after arming
 
     def summary(self, nominal: VehicleConfig) -> dict[str, Any]:
         """The JSON a sweep keeps of the trial: every draw, and the truth's deviation from ``nominal``."""
         return {"seed": self.seed, "kind": self.truth.kind, "deviation": self.truth.deviation(nominal),
-                "object_offset_mm": [[round(1000.0 * v, 2) for v in pair] for pair in self.object_offsets_m],
+                "object_offset_along_across_mm": [[round(1000.0 * v, 2) for v in pair] for pair in self.object_offsets_m],
                 "payload_kg": [round(m, 4) for m in self.payload_kg],
                 "draught_n": [round(v, 4) for v in self.draught_n], "gust_std_n": round(self.gust_std_n, 4),
                 "mocap_latency_ms": round(1000.0 * self.mocap_latency_s, 2),
                 "mocap_dropouts_s": [[round(a, 3), round(b, 3)] for a, b in self.dropouts_s]}
 
 
-def _band_axes(scene: Scene, obj) -> tuple[np.ndarray, np.ndarray]:
-    """Horizontal unit vectors along and across the band's long axis where it meets ``obj``: the
-    band curls around a lying object, so its long axis lies across the object's axis (DER); for a
-    standing object it lies across the vehicle's heading (ASM: the arm reaches along the heading)."""
-    heading = obj.axis_heading_rad if obj.kind == "lying" else scene.start_yaw_rad
-    across = np.array([math.cos(heading), math.sin(heading)])
-    along = np.array([-across[1], across[0]])
-    return along, across
+def _band_axes(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal unit vectors along and across the band's long axis, which is the base's y axis
+    (sim/plant.py, the band frame), so it turns with the vehicle's heading alone."""
+    yaw = scene.start_yaw_rad
+    return np.array([-math.sin(yaw), math.cos(yaw)]), np.array([math.cos(yaw), math.sin(yaw)])
 
 
 def draw_trial(cfg: VehicleConfig, scene: Scene, seed: int, truth: str = "randomized",
                window_s: tuple[float, float] = (0.0, 40.0)) -> TrialConditions:
     """Trial ``seed``'s conditions; ``truth`` is the kind of true vehicle (randomized from the
-    same seed, or nominal), ``window_s`` the world times the mocap dropouts may start in."""
-    if truth not in TRUTH_KINDS:
-        raise field_error("--truth", truth, f"must be one of {', '.join(TRUTH_KINDS)} in a sweep")
+    same seed, or nominal), ``window_s`` the times after arming the mocap dropouts may start in."""
+    if truth not in ("randomized", "nominal"):
+        raise field_error("--truth", truth, "must be randomized or nominal in a sweep")
     t0 = finite_float("window_s[0]", window_s[0], 0.0)
     t1 = finite_float("window_s[1]", window_s[1], t0)
     rng = np.random.default_rng([_CONDITIONS_STREAM, int(seed)])
@@ -111,8 +108,8 @@ def draw_trial(cfg: VehicleConfig, scene: Scene, seed: int, truth: str = "random
 def trial_scene(scene: Scene, cond: TrialConditions) -> Scene:
     """The room as it really is in the trial: each object moved by its offset, weighing its payload."""
     objects = []
+    along, across = _band_axes(scene)
     for obj, (along_m, across_m), mass in zip(scene.objects, cond.object_offsets_m, cond.payload_kg, strict=True):
-        along, across = _band_axes(scene, obj)
         x, y, z = obj.centre_enu_m
         dx, dy = along * along_m + across * across_m
         objects.append(dataclasses.replace(obj, centre_enu_m=(x + float(dx), y + float(dy), z), mass_kg=mass))
@@ -125,8 +122,7 @@ def trial_world(cfg: VehicleConfig, scene: Scene, cond: TrialConditions) -> SimW
     world_sim = with_changes(sim, mocap=with_changes(sim.mocap, latency_s=cond.mocap_latency_s),
                              wind=with_changes(sim.wind, steady_n=cond.draught_n, gust_std_n=cond.gust_std_n))
     world = SimWorld(with_changes(cfg, sim=world_sim), trial_scene(scene, cond), seed=cond.seed, truth=cond.truth)
-    for start, end in cond.dropouts_s:
-        world.mocap_sensor.force_dropout(start, end)
+    world.dropouts_after_arming_s = cond.dropouts_s
     return world
 
 

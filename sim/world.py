@@ -150,6 +150,7 @@ class Commander:
             self._event("arming denied: no external-vision position")
             return CommandResult.DENIED
         self.armed, self.armed_t_s, self.took_off = True, w.t_s, False
+        w.arming_dropouts_begin()
         self._event("armed")
         return CommandResult.ACCEPTED
 
@@ -315,6 +316,14 @@ class SimWorld:
         # what the joints were last told (the plant starts holding its initial angles)
         self.joint_goal: tuple[JointMode, np.ndarray] = (JointMode.POSITION, np.array(scene.start_alpha_rad, dtype=float))
         self.mocap_sensor.record(0.0, self.plant.frame_centre_enu_m, self.plant.q_wxyz)
+        self.dropouts_after_arming_s: tuple[tuple[float, float], ...] = ()  # (start, end) after the first arming
+
+    def arming_dropouts_begin(self) -> None:
+        """The vehicle armed: the mocap dropouts timed from arming are placed now (a sweep trial's,
+        whose mission starts at its arming), once."""
+        for start, end in self.dropouts_after_arming_s:
+            self.mocap_sensor.force_dropout(self.t_s + start, self.t_s + end)
+        self.dropouts_after_arming_s = ()
 
     @property
     def t_s(self) -> float:

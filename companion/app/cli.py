@@ -37,7 +37,7 @@ EXIT_CODES = {0: "success", 1: "refused or failed (the daemon said no; an unexpe
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
-    p.add_argument("--seed", type=int, default=0, help=f"seed of every random process in the simulator (0…{SEED_MAX})")
+    p.add_argument("--seed", type=int, help=f"seed of every random process in the simulator (0…{SEED_MAX}; default 0)")
     p.add_argument("--truth", help=TRUTH_HELP)
     p.add_argument("--out", type=Path, help="run directory for the log, summary and figures (default: runs/<mission>-<controller>-seed<N>)")
 
@@ -198,6 +198,10 @@ def _check_args(args: argparse.Namespace) -> None:
     if seed is not None and not 0 <= seed <= SEED_MAX:
         raise field_error("--seed", seed, f"must be an integer within [0, {SEED_MAX}]")
     trial = getattr(args, "trial", None)
+    if trial is not None and seed is not None:
+        raise field_error("--seed", seed, "does not apply with --trial: the trial's seed is its own")
+    if seed is None and args.command in ("run", "compare"):
+        args.seed = 0
     if trial is not None:
         if not 0 <= trial <= SEED_MAX:
             raise field_error("--trial", trial, f"must be an integer within [0, {SEED_MAX}]")
@@ -207,9 +211,9 @@ def _check_args(args: argparse.Namespace) -> None:
             raise field_error("--truth", args.truth, "must be randomized or nominal with --trial")
         args.backend = "sim"
     if args.command == "sweep":
-        from companion.app.sweep import MAX_TRIALS, MAX_WORKERS
+        from companion.app.sweep import MAX_TRIALS, max_workers
 
-        for flag, limit in (("trials", MAX_TRIALS), ("workers", MAX_WORKERS)):
+        for flag, limit in (("trials", MAX_TRIALS), ("workers", max_workers())):
             value = getattr(args, flag)
             if value is not None and not 1 <= value <= limit:
                 raise field_error(f"--{flag}", value, f"must be an integer within [1, {limit}]")
@@ -241,7 +245,7 @@ def _dispatch(args: argparse.Namespace) -> tuple[int, object]:
 
     if args.command == "run":
         summary = runner.run_command(args)
-        return (0 if summary["outcome"] == "completed" else 6), summary
+        return (0 if summary["outcome_kind"] == "completed" else 6), summary
     if args.command == "compare":
         return 0, runner.compare_command(args)
     if args.command == "sweep":

@@ -242,7 +242,7 @@ class Comparison:
 
 def flight_caveat(summary: Mapping, grasp_expected: bool) -> str | None:
     """Why one flight's RMS does not compare with a whole flight of its mission, or None."""
-    if summary["outcome"] != "completed":
+    if summary["outcome_kind"] != "completed":
         return f"not a comparison: the flight did not complete ({summary['outcome']})"
     if grasp_expected and not summary["grasp"]["held"]:
         return NOT_HELD

@@ -20,7 +20,7 @@ from typing import Callable
 from companion import __version__
 from companion.runtime.session import FlightSession, RunResult
 from companion.config import SiteConfig, VehicleConfig, load_vehicle
-from companion.errors import AerograspError, ConfigError
+from companion.errors import AerograspError, ConfigError, field_error
 from companion.validation import live_view_endpoint
 from companion.runtime.flightlog import FlightLog, dumps_json_safe
 from companion.runtime.liveview import LiveView
@@ -64,8 +64,10 @@ def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = 
     serves the flight to Foxglove while it flies. ``trial`` (a trial seed, sim only) flies that
     randomized trial of ``sweep`` (its truth of kind ``truth``), with its log and figures."""
     if trial is not None:
+        if backend != "sim":
+            raise field_error("trial", trial, f"flies on the simulator only (backend {backend!r})")
         conditions = trial_conditions(cfg, mission, trial, truth)
-        seed, vehicle_truth, stem = trial, conditions.truth, f"trial{trial}"
+        seed, vehicle_truth, stem = trial, None, f"trial{trial}"
     else:
         conditions, stem = None, f"seed{seed}"
         vehicle_truth = simulated_truth(backend, truth, cfg, seed)  # a bad truth file stops here, before any output
@@ -89,9 +91,9 @@ def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = 
 
 def _trial_verdict(summary: dict, mission) -> dict:
     """A trial's success and failure kind, as ``sweep`` counts them."""
-    from companion.app.sweep import classify, failure_key, grasp_expected
+    from companion.app.sweep import classify, failure_key
 
-    failure = classify(summary["outcome_kind"], summary["grasp"], mission.tray, grasp_expected(mission))
+    failure = classify(summary["outcome_kind"], summary["grasp"], mission)
     return {"success": failure is None,
             "failure": None if failure is None else failure_key(failure, summary["outcome_fault"])}
 
@@ -289,24 +291,29 @@ def sweep_command(args) -> dict:
     mission = load_mission(args.mission, vehicle=cfg)
     plan = sweep.SweepPlan(cfg=cfg, mission=mission, controllers=parse_controllers("--controllers", args.controllers),
                            trials=args.trials, seed=args.seed, truth=args.truth or "randomized")
-    engine_name = args.engine or ("dask" if args.dask else "processes")
-    if args.dask and engine_name != "dask":
+    engine_name = args.engine or ("dask" if args.dask is not None else "processes")
+    if args.dask is not None and engine_name != "dask":
         raise ConfigError(f"--dask = {args.dask!r}: names a Dask scheduler, so --engine must be dask (got {engine_name})")
-    address = sweep.dask_address("--dask", args.dask) if args.dask else None
-    workers = args.workers if args.workers is not None else sweep.default_workers()
+    address = sweep.dask_address("--dask", args.dask) if args.dask is not None else None
+    if address is not None and args.workers is not None:
+        raise ConfigError(f"--workers = {args.workers}: sizes a local cluster; the one at --dask has its own workers")
     out = prepare_output_dir("--out", args.out if args.out is not None else
                              RUNS_DIR / f"sweep-{mission.id.replace(':', '-')}-seed{args.seed}")
     bar = sweep.SweepProgressBar() if not args.quiet else None
     try:
-        with sweep.engine_for(engine_name, workers, address) as engine:
+        with sweep.engine_for(engine_name, args.workers, address) as engine:
             result = sweep.run_sweep(plan, engine, bar)
     finally:
         if bar is not None:
             bar.close()
     paper = _paper_rows(mission.id)
     table = sweep.sweep_table(result, paper)
-    result["figures"] = [str(p) for p in sweep.sweep_figures(result, out, paper)]
     (out / sweep.TABLE_FILE).write_text(table, encoding="utf-8")
+    (out / sweep.SWEEP_FILE).write_text(dumps_json_safe(result, indent=2), encoding="utf-8")  # before the figures
+    try:
+        result["figures"] = [str(p) for p in sweep.sweep_figures(result, out, paper)]
+    except (OSError, ValueError, TypeError) as exc:  # a figure: the trials stand
+        result["figures_error"] = f"{type(exc).__name__}: {exc}"
     (out / sweep.SWEEP_FILE).write_text(dumps_json_safe(result, indent=2), encoding="utf-8")
     print(table, end="")
     print(f"{result['sim_time_s']:.0f} s simulated in {result['wall_time_s']:.0f} s · sweep directory: {out}")
@@ -320,7 +327,7 @@ def compare_command(args) -> dict:
     mission = load_mission(args.mission, vehicle=cfg)
     controllers = parse_controllers("--controllers", args.controllers)
     base = args.out or RUNS_DIR / f"compare-{mission.id.replace(':', '-')}-seed{args.seed}"
-    grasp_expected = any(step.kind == "wait_grasp" for step in mission.steps)
+    grasp_expected = mission.expects_grasp
     flights = {}
     for controller in controllers:
         with MissionProgressBar(mission, controller) as bar:

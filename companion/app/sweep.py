@@ -17,20 +17,21 @@ Each trial depends on its seed alone and the results are put back in trial order
 engine and every number of workers gives the same per-trial results.
 
 Per controller the summary gives the success rate with its Wilson 95 % interval, the failure
-kinds with their counts, and the median and 95th percentile of each RMS column over the trials
-that flew the tracked window.
+kinds with their counts, and the median and 95th percentile of each RMS column over its
+successful trials.
 """
 
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import contextlib
 import enum
+import functools
 import logging
 import math
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -42,16 +43,16 @@ import numpy as np
 from companion.config import VehicleConfig
 from companion.core.flight_core import OutcomeKind
 from companion.core.metrics import DOF_KEYS
-from companion.errors import AerograspError, ConfigError, field_error
+from companion import __version__
+from companion.errors import ConfigError, field_error
 from companion.runtime.session import FlightSession
 from missions import Mission
 
-ENGINES = ("processes", "dask")
 WILSON_Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 CHUNKS_PER_WORKER = 64  # many small chunks per worker keep the progress bar moving and every worker busy to the end
 MAX_TRIALS = 100_000
-MAX_WORKERS = 1024
-DASK_SCHEMES = ("tcp://", "tls://")
+WORKERS_PER_CORE_MAX = 4  # more local workers than this per core only queue for the CPU and fill the memory
+DASK_SCHEME = "tcp://"
 DASK_CONNECT_TIMEOUT_S = 10.0  # ASM: a scheduler on the lab network answers well within this
 SWEEP_FILE = "sweep.json"
 TABLE_FILE = "sweep_table.txt"
@@ -60,21 +61,16 @@ TABLE_FILE = "sweep_table.txt"
 class TrialFailure(enum.Enum):
     """Why a trial did not succeed (the JSON's ``failures`` keys; a failsafe landing adds its fault)."""
 
-    FAILSAFE_LAND = "failsafe_land"
+    FAILSAFE_LAND = "failsafe_land"  # the first four (and TAKEOVER) are the flight's OutcomeKind
     AUTOPILOT_DISARMED = "autopilot_disarmed"
     LANDED_EARLY = "landed_early"
     GRASP_TIMEOUT = "grasp_timeout"
+    TAKEOVER = "takeover"
     NOT_HELD = "not_held"  # the band closed without the object
     DROPPED = "dropped"  # held, then the payload broke away in flight
     NOT_RELEASED = "not_released"  # still held (or nowhere to be found) when the flight ended
     MISSED_TRAY = "missed_tray"  # released, landed outside the tray
     ERROR = "error"  # the trial could not fly (its message is in the trial's ``error``)
-
-
-_OUTCOME_FAILURES = {OutcomeKind.FAILSAFE_LAND: TrialFailure.FAILSAFE_LAND,
-                     OutcomeKind.AUTOPILOT_DISARMED: TrialFailure.AUTOPILOT_DISARMED,
-                     OutcomeKind.LANDED_EARLY: TrialFailure.LANDED_EARLY,
-                     OutcomeKind.GRASP_TIMEOUT: TrialFailure.GRASP_TIMEOUT}
 
 
 def failure_key(failure: TrialFailure, fault: str | None) -> str:
@@ -84,12 +80,12 @@ def failure_key(failure: TrialFailure, fault: str | None) -> str:
     return failure.value
 
 
-def classify(outcome_kind: str, grasp: Mapping, tray, grasp_expected: bool) -> TrialFailure | None:
+def classify(outcome_kind: str, grasp: Mapping, mission) -> TrialFailure | None:
     """A finished trial's failure, None for a success (see the module docstring)."""
     kind = OutcomeKind(outcome_kind)
     if kind is not OutcomeKind.COMPLETED:
-        return _OUTCOME_FAILURES.get(kind, TrialFailure.LANDED_EARLY)
-    if not grasp_expected:
+        return TrialFailure(kind.value)  # every other outcome kind is a failure kind of that name
+    if not mission.expects_grasp:
         return None
     if not grasp.get("held"):
         return TrialFailure.NOT_HELD
@@ -98,7 +94,7 @@ def classify(outcome_kind: str, grasp: Mapping, tray, grasp_expected: bool) -> T
     landed = grasp.get("object_landed_enu_m")
     if grasp.get("released_t_s") is None or landed is None:
         return TrialFailure.NOT_RELEASED
-    if tray is not None and not tray.holds(landed):
+    if mission.tray is not None and not mission.tray.holds(landed):
         return TrialFailure.MISSED_TRAY
     return None
 
@@ -139,16 +135,12 @@ class SweepPlan:
             raise field_error("--trials", self.trials, f"must be an integer within [1, {MAX_TRIALS}]")
 
 
-def grasp_expected(mission) -> bool:
-    return any(step.kind == "wait_grasp" for step in mission.steps)
-
-
-def trial_record(*, controller: str, index: int, seed: int, outcome: str, outcome_kind: str,
+def trial_record(*, controller: str, index: int, seed: int, outcome: str, outcome_kind: str | None,
                  outcome_fault: str | None, grasp: Mapping, rms: Mapping[str, float], sim_time_s: float,
                  truth: Mapping, mission, error: str | None = None) -> dict:
-    """One trial's result as the sweep's JSON keeps it (``error``: why it could not fly)."""
-    failure = TrialFailure.ERROR if error is not None else \
-        classify(outcome_kind, grasp, mission.tray, grasp_expected(mission))
+    """One trial's result as the sweep's JSON keeps it (``error``: why it could not fly; its
+    ``outcome_kind`` is then None)."""
+    failure = TrialFailure.ERROR if error is not None else classify(outcome_kind, grasp, mission)
     landed = grasp.get("object_landed_enu_m")
     extra = {"error": error} if error is not None else {}
     return {"controller": controller, "index": index, "seed": seed, "outcome": outcome, "outcome_kind": outcome_kind,
@@ -171,10 +163,10 @@ def fly_trial(plan: SweepPlan, controller: str, index: int) -> dict:
     try:
         backend = trial_backend(cfg, mission, conditions)
         result = asyncio.run(FlightSession(cfg, mission, backend.ports, controller=controller).run())
-    except AerograspError as exc:  # a trial that cannot fly is counted, and the sweep goes on
-        return trial_record(controller=controller, index=index, seed=seed, outcome=f"error: {exc}",
-                            outcome_kind=OutcomeKind.COMPLETED.value, outcome_fault=None, grasp={}, rms={},
-                            sim_time_s=math.nan, truth=truth, mission=mission, error=f"{type(exc).__name__}: {exc}")
+    except Exception as exc:  # a trial that cannot fly is counted with its error, and the sweep goes on
+        return trial_record(controller=controller, index=index, seed=seed, outcome=f"error: {exc}", outcome_kind=None,
+                            outcome_fault=None, grasp={}, rms={}, sim_time_s=math.nan, truth=truth, mission=mission,
+                            error=f"{type(exc).__name__}: {exc}")
     return trial_record(controller=controller, index=index, seed=seed, outcome=result.outcome,
                         outcome_kind=result.outcome_kind, outcome_fault=result.outcome_fault,
                         grasp={**result.grasp, **backend.grasp_truth()}, rms=result.rms, sim_time_s=result.sim_time_s,
@@ -195,28 +187,30 @@ def chunks(trials: int, workers: int) -> list[tuple[int, ...]]:
 
 # --- engines -------------------------------------------------------------------------------------
 
+def _ignore_sigint() -> None:
+    """A worker leaves Ctrl-C to the sweep, which stops the pool (a terminal sends SIGINT to all)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class ProcessEngine:
-    """Chunks on ``workers`` local processes (spawned: a worker starts from a clean interpreter)."""
+    """Chunks on ``workers`` local processes (spawned: each starts from a clean interpreter)."""
 
     name = "processes"
 
     def __init__(self, workers: int):
         self.workers = workers
         self.address = None
-        self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers,
-                                                            mp_context=multiprocessing.get_context("spawn"))
+        self._pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_ignore_sigint)
 
     def run(self, plan: SweepPlan, controller: str, work: Sequence[Sequence[int]]) -> Iterator[list[dict]]:
-        futures = [self._pool.submit(fly_chunk, plan, controller, indices) for indices in work]
-        try:
-            for future in concurrent.futures.as_completed(futures):
-                yield future.result()
-        finally:
-            for future in futures:
-                future.cancel()  # no-op on those done
+        yield from self._pool.imap_unordered(functools.partial(fly_chunk, plan, controller), work)
 
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+    def close(self, interrupted: bool = False) -> None:
+        if interrupted:
+            self._pool.terminate()  # trials under way are abandoned, not waited for
+        else:
+            self._pool.close()
+        self._pool.join()
 
 
 class DaskEngine:
@@ -225,12 +219,11 @@ class DaskEngine:
 
     name = "dask"
 
-    def __init__(self, workers: int, address: str | None = None):
+    def __init__(self, workers: int | None, address: str | None = None):
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError:
             raise ConfigError("--engine dask: Dask is not installed (pip install 'aerograsp[dask]')") from None
-        self.workers = workers
         self._cluster = None
         logging.getLogger("distributed").setLevel(logging.WARNING)  # its start-up notices are not the sweep's
         if address is None:
@@ -238,14 +231,41 @@ class DaskEngine:
             self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                          scheduler_port=0, dashboard_address="127.0.0.1:0",
                                          silence_logs=logging.WARNING)
-            self._client = Client(self._cluster)
+            try:
+                self._client = Client(self._cluster)
+            except BaseException:
+                self._cluster.close()
+                raise
         else:
             try:
                 self._client = Client(address, timeout=DASK_CONNECT_TIMEOUT_S)
             except (OSError, TimeoutError) as exc:
                 raise ConfigError(f"--dask = {address!r}: no Dask scheduler answered ({exc})") from None
-            self.workers = len(self._client.scheduler_info().get("workers", {})) or workers
+            try:
+                self._check_remote(address)
+            except BaseException:
+                self._client.close()
+                raise
+        self.workers = len(self._client.scheduler_info().get("workers", {}))
         self.address = self._client.scheduler.address
+
+    def _check_remote(self, address: str) -> None:
+        """A lab's cluster: some worker up within the timeout, each running this aerograsp."""
+        try:
+            self._client.wait_for_workers(1, timeout=DASK_CONNECT_TIMEOUT_S)
+        except TimeoutError:
+            raise ConfigError(f"--dask = {address!r}: the scheduler has no worker (start one with "
+                              f"`dask worker {address}`)") from None
+        try:
+            versions = self._client.run(software_version)
+        except Exception as exc:  # a worker that cannot import aerograsp
+            raise ConfigError(f"--dask = {address!r}: a worker cannot run aerograsp ({type(exc).__name__}: {exc}); "
+                              f"install aerograsp {__version__} on every worker") from None
+        other = {worker: v for worker, v in versions.items() if v != __version__}
+        if other:
+            worker, version = next(iter(other.items()))
+            raise ConfigError(f"--dask = {address!r}: worker {worker} runs aerograsp {version}, this is {__version__}; "
+                              "every worker must run the same version")
 
     def run(self, plan: SweepPlan, controller: str, work: Sequence[Sequence[int]]) -> Iterator[list[dict]]:
         from dask.distributed import as_completed
@@ -257,37 +277,49 @@ class DaskEngine:
         finally:
             self._client.cancel([f for f in futures if not f.done()])
 
-    def close(self) -> None:
+    def close(self, interrupted: bool = False) -> None:
         self._client.close()
         if self._cluster is not None:
             self._cluster.close()
 
 
+def software_version() -> str:
+    """This aerograsp's version (run on each Dask worker to check it matches)."""
+    return __version__
+
+
 def dask_address(flag: str, value: str) -> str:
-    """A scheduler address as ``tcp://HOST:PORT`` (``HOST:PORT`` means tcp)."""
+    """A scheduler address as ``tcp://HOST:PORT`` (``HOST:PORT`` means tcp; TLS would need
+    certificates, which the sweep has no flags for)."""
     text = value.strip()
-    if not any(text.startswith(s) for s in DASK_SCHEMES):
+    if not text.startswith(DASK_SCHEME):
         if "://" in text:
-            raise field_error(flag, value, f"must be a Dask scheduler address, {' or '.join(DASK_SCHEMES)}HOST:PORT")
-        text = "tcp://" + text
+            raise field_error(flag, value, f"must be a Dask scheduler address, {DASK_SCHEME}HOST:PORT")
+        text = DASK_SCHEME + text
     host, sep, port = text.split("://", 1)[1].rpartition(":")
     if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
         raise field_error(flag, value, "must be HOST:PORT with a port within [1, 65535], e.g. tcp://10.0.0.5:8786")
     return text
 
 
-def open_engine(name: str, workers: int, address: str | None = None):
+ENGINES = {"processes": ProcessEngine, "dask": DaskEngine}
+
+
+def open_engine(name: str, workers: int | None, address: str | None = None):
+    """``workers`` local processes (None: this computer's cores); a Dask ``address``: its own."""
+    if name not in ENGINES:
+        raise field_error("--engine", name, f"must be one of {', '.join(ENGINES)}")
     if name == "processes":
-        return ProcessEngine(workers)
-    if name == "dask":
-        return DaskEngine(workers, address)
-    raise field_error("--engine", name, f"must be one of {', '.join(ENGINES)}")
+        return ProcessEngine(workers or default_workers())
+    return DaskEngine(workers or (default_workers() if address is None else None), address)
 
 
 # --- the sweep -----------------------------------------------------------------------------------
 
 def summarize_controller(records: Sequence[dict]) -> dict:
-    """Success, its interval, failure counts and the RMS medians and 95th percentiles of one controller."""
+    """Success, its interval, failure counts, and the RMS medians and 95th percentiles of one
+    controller over its successful trials (flights that carried the object all the way: a trial
+    that failed part-way flew another flight, and its tracking errors do not compare)."""
     trials = len(records)
     success = sum(1 for r in records if r["success"])
     failures: dict[str, int] = {}
@@ -296,7 +328,7 @@ def summarize_controller(records: Sequence[dict]) -> dict:
             failures[r["failure"]] = failures.get(r["failure"], 0) + 1
     rms = {}
     for key in DOF_KEYS:
-        values = np.array([r["rms"][key] for r in records], dtype=float)
+        values = np.array([r["rms"][key] for r in records if r["success"]], dtype=float)
         values = values[np.isfinite(values)]
         rms[key] = {"median": float(np.median(values)) if values.size else math.nan,
                     "p95": float(np.percentile(values, 95)) if values.size else math.nan, "trials": int(values.size)}
@@ -368,7 +400,7 @@ def sweep_table(result: Mapping, paper: Mapping[str, Mapping[str, float]] | None
         failures = ", ".join(f"{kind} {n}" for kind, n in c["failures"].items()) or "none"
         lines.append(f"failures, {name}: {failures}")
     header = "".join(f"{key:>14s}" for key in DOF_KEYS)
-    lines.append(f"RMS over the trials that flew the tracked window, median / p95:\n{'':<12s}{header}")
+    lines.append(f"RMS over the successful trials, median / p95:\n{'':<12s}{header}")
     for name, c in result["controllers"].items():
         cells = "".join(f"{_cell(c['rms'][key]['median'], key)}/{_cell(c['rms'][key]['p95'], key)}".rjust(14)
                         for key in DOF_KEYS)
@@ -411,7 +443,7 @@ def sweep_figures(result: Mapping, out_dir: Path, paper: Mapping[str, Mapping[st
     axes = fig.subplots(2, 4).ravel()
     records = result["trials"]
     for ax, key in zip(axes, DOF_KEYS):
-        data = [[r["rms"][key] for r in records if r["controller"] == n and r["rms"][key] is not None
+        data = [[r["rms"][key] for r in records if r["controller"] == n and r["success"]
                  and math.isfinite(r["rms"][key])] for n in names]
         shown = [i for i, d in enumerate(data) if d]
         if shown:
@@ -423,20 +455,27 @@ def sweep_figures(result: Mapping, out_dir: Path, paper: Mapping[str, Mapping[st
         ax.set_title(key, fontsize=9)
     if paper:
         axes[0].legend(fontsize=7)
-    fig.suptitle(f"{result['mission']}: RMS per trial (box: quartiles, whiskers 5–95 %)", fontsize=10)
+    fig.suptitle(f"{result['mission']}: RMS per successful trial (box: quartiles, whiskers 5–95 %)", fontsize=10)
     paths.append(save_png(fig, out_dir / "rms_distributions.png"))
     return paths
 
 
 def default_workers() -> int:
+    """This computer's cores (those this process may run on)."""
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
+def max_workers() -> int:
+    return WORKERS_PER_CORE_MAX * default_workers()
+
+
 @contextlib.contextmanager
-def engine_for(name: str, workers: int, address: str | None):
+def engine_for(name: str, workers: int | None, address: str | None):
     engine = open_engine(name, workers, address)
     try:
         yield engine
-    finally:
-        engine.close()
+    except BaseException:
+        engine.close(interrupted=True)
+        raise
+    engine.close()
 

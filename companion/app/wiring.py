@@ -77,17 +77,19 @@ def sim_backend(cfg: VehicleConfig, mission, seed: int, realtime: bool = False, 
                    vehicle_truth=world.truth)
 
 
-def mission_window_s(mission) -> tuple[float, float]:
-    """The world times a randomized trial's mocap dropouts may start in: from the start to the
-    mission's nominal end (the sum of its steps' durations; waits that end at once count 0)."""
-    return 0.0, float(sum(getattr(step, "duration_s", 0.0) or 0.0 for step in mission.steps))
+def mission_window_s(mission, cfg: VehicleConfig) -> tuple[float, float]:
+    """When a randomized trial's mocap dropouts may start, in seconds after arming: from take-off
+    to the start of the landing on the mission's nominal timeline (waits ending at once)."""
+    from missions.sequencer import validate_timeline
+
+    return 0.0, float(validate_timeline(mission, vehicle=cfg)[mission.land_index].start_s)
 
 
 def trial_conditions(cfg: VehicleConfig, mission, seed: int, truth: str = "randomized"):
     """Randomized trial ``seed`` of ``mission`` (``sim.trials.TrialConditions``)."""
     from sim.trials import draw_trial
 
-    return draw_trial(cfg, scene_for(mission), seed, truth=truth, window_s=mission_window_s(mission))
+    return draw_trial(cfg, scene_for(mission), seed, truth=truth, window_s=mission_window_s(mission, cfg))
 
 
 def trial_backend(cfg: VehicleConfig, mission, conditions, realtime: bool = False) -> Backend:

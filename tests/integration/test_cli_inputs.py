@@ -71,6 +71,11 @@ def test_a_mission_that_is_not_utf8_or_a_directory(in_tmp, capsys):
     (["sweep", "pick-and-place", "--dask", "tcp://10.0.0.5"], "--dask = 'tcp://10.0.0.5'"),
     (["sweep", "pick-and-place", "--dask", "http://10.0.0.5:8786"], "--dask = 'http://10.0.0.5:8786'"),
     (["sweep", "pick-and-place", "--seed", "-1"], "--seed = -1"),
+    (["sweep", "pick-and-place", "--dask", ""], "--dask = ''"),
+    (["sweep", "pick-and-place", "--dask", "tls://10.0.0.5:8786"], "--dask = 'tls://10.0.0.5:8786'"),
+    (["sweep", "pick-and-place", "--dask", "tcp://10.0.0.5:8786", "--workers", "2"], "--workers = 2"),
+    (["sweep", "pick-and-place", "--workers", "100000"], "--workers = 100000"),
+    (["run", "pick-and-place", "--trial", "7", "--seed", "3"], "--seed = 3"),
 ])
 def test_every_flag_is_checked_on_every_backend(in_tmp, capsys, argv, field):
     line = one_error_line(capsys, main(argv), 2)

@@ -129,7 +129,7 @@ def test_brief_mocap_dropout_mid_mission_is_survived():
     result, world, _ = _fly_when_airborne(load_mission(str(HOVER), vehicle=CFG), drop)
     states = [s for _, s, _ in result.failsafe_history]
     assert states[:2] == [Failsafe.HOLD, Failsafe.NOMINAL] and Failsafe.LAND not in states
-    assert result.outcome == "completed"
+    assert (result.outcome, result.outcome_kind, result.outcome_fault) == ("completed", "completed", None)
     assert not world.commander.armed and world.plant.on_ground
 
 
@@ -139,6 +139,7 @@ def test_long_mocap_dropout_ends_in_a_controlled_landing_never_a_crash():
 
     result, world, _ = _fly_when_airborne(load_mission(str(HOVER), vehicle=CFG), drop)
     assert result.outcome.startswith("failsafe land: pose lost")
+    assert (result.outcome_kind, result.outcome_fault) == ("failsafe_land", "pose lost")
     assert any(kind == "autopilot_land" for _, kind, _ in result.events)
     assert not world.commander.armed and world.plant.on_ground
     rpy = world.plant.chi[3:5]
@@ -169,6 +170,7 @@ def test_a_refused_command_is_a_failsafe_reason_not_the_end_of_the_run(refusals,
     assert kinds.count("command_refused") == 1  # logged when the refusals begin, not every tick
     if lands:
         assert result.outcome.startswith("failsafe land: joint command refused by the device")
+        assert (result.outcome_kind, result.outcome_fault) == ("failsafe_land", "command refused")
     else:
         assert result.outcome == "completed"
         assert [state for _, state, _ in result.failsafe_history] == [Failsafe.DISARMED]  # no hold on the way
@@ -179,6 +181,7 @@ def test_operator_abort_mid_flight_lands_and_disarms():
     result, world, abort_s = _fly_when_airborne(load_mission(str(HOVER), vehicle=CFG),
                                                 lambda world, companion: companion.request_land("operator"))
     assert result.outcome == "failsafe land: abort: operator"
+    assert (result.outcome_kind, result.outcome_fault) == ("failsafe_land", "abort")
     assert not world.commander.armed and world.plant.on_ground
     assert result.sim_time_s - abort_s < 6.0  # 0.6 m at the 0.4 m/s landing speed, plus spool-down
 

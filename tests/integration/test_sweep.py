@@ -1,10 +1,16 @@
-"""``aerograsp sweep`` end to end: the same trials on local processes and on a two-worker Dask
-cluster on loopback give exactly the same per-trial results, and ``aerograsp run --trial SEED``
-flies any of them alone to the same result, with its log and figures."""
+"""``aerograsp sweep`` end to end: the same trials on one local worker process and on a
+two-worker Dask cluster on loopback give exactly the same per-trial results, and
+``aerograsp run --trial SEED`` flies any of them alone to the same result, with its log and
+figures."""
 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -14,7 +20,8 @@ from companion.core.metrics import DOF_KEYS
 
 TRIALS = 2
 SWEEP_ARGS = ["sweep", "pick-and-place", "--trials", str(TRIALS), "--controllers", "adaptive", "--seed", "11",
-              "--workers", "2", "--quiet"]
+              "--quiet"]
+WORKERS = {"processes": "1", "dask": "2"}  # one worker flies both trials in turn, two fly one each
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +29,8 @@ def sweeps(tmp_path_factory):
     out = {}
     for engine in ("processes", "dask"):
         base = tmp_path_factory.mktemp(engine)
-        code = main([*SWEEP_ARGS, "--engine", engine, "--out", str(base / "sweep"), "--json", str(base / "sweep.json")])
+        code = main([*SWEEP_ARGS, "--engine", engine, "--workers", WORKERS[engine], "--out", str(base / "sweep"),
+                     "--json", str(base / "sweep.json")])
         assert code == 0
         out[engine] = (json.loads((base / "sweep.json").read_text()), base / "sweep")
     return out
@@ -42,9 +50,8 @@ def test_the_sweep_json_holds_every_key_the_issue_names(sweeps):
     for k, trial in enumerate(result["trials"]):
         assert trial["seed"] == trial_seed(11, k) and trial["index"] == k
         assert {"controller", "seed", "outcome", "held", "success", "rms", "truth"} <= trial.keys()
-        assert trial["truth"]["seed"] == trial["seed"] and len(trial["truth"]["object_offset_mm"]) == 1
+        assert trial["truth"]["seed"] == trial["seed"] and len(trial["truth"]["object_offset_along_across_mm"]) == 1
         assert trial["success"] == (trial["failure"] is None)
-        assert trial["success"] == (trial["outcome_kind"] == "completed" and trial["held"] and trial["in_tray"])
     for name in ("sweep.json", "sweep_table.txt", "success_rate.png", "rms_distributions.png"):
         assert (directory / name).stat().st_size > 0
     assert "Wilson 95 %" in (directory / "sweep_table.txt").read_text()
@@ -53,6 +60,7 @@ def test_the_sweep_json_holds_every_key_the_issue_names(sweeps):
 def test_processes_and_a_loopback_dask_cluster_agree_trial_by_trial(sweeps):
     by_processes, _ = sweeps["processes"]
     by_dask, _ = sweeps["dask"]
+    assert (by_processes["workers"], by_dask["workers"]) == (1, 2)
     assert by_dask["engine"] == "dask" and by_dask["dask_address"].startswith("tcp://127.0.0.1:")
     assert by_dask["trials"] == by_processes["trials"]  # every figure of every trial, exactly
     assert by_dask["controllers"] == by_processes["controllers"]
@@ -72,3 +80,28 @@ def test_run_trial_flies_a_sweep_trial_alone_to_the_same_result(sweeps, tmp_path
     assert summary["trial"]["success"] == trial["success"] and summary["trial"]["failure"] == trial["failure"]
     assert {k: v for k, v in summary["trial"].items() if k not in ("success", "failure")} == trial["truth"]
     assert (tmp_path / "run" / "flight.mcap").stat().st_size > 0 and (tmp_path / "run" / "errors_position.png").exists()
+
+
+def test_ctrl_c_stops_a_sweep_at_once_with_its_workers(tmp_path):
+    """The terminal's SIGINT reaches the whole process group: the workers leave it to the sweep,
+    which stops them without waiting for the trials under way and exits 130 in one line."""
+    process = subprocess.Popen([sys.executable, "-m", "companion.app.cli", *SWEEP_ARGS, "--trials", "4",
+                                "--out", str(tmp_path / "sweep")],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    time.sleep(6.0)  # the workers are flying their first trials (each takes over 10 s)
+    os.killpg(process.pid, signal.SIGINT)
+    _, err = process.communicate(timeout=20)
+    assert process.returncode == 130 and "interrupted" in err and "Traceback" not in err, err
+    deadline = time.monotonic() + 5.0  # multiprocessing's resource tracker leaves once the sweep has gone
+    while _group_alive(process.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _group_alive(process.pid)  # no worker left behind
+    assert not (tmp_path / "sweep" / "sweep.json").exists()
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True

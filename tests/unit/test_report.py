@@ -338,9 +338,10 @@ def test_a_log_without_ticks_is_a_log_error_naming_the_path(tmp_path):
 
 # --- the compare command's rows --------------------------------------------------------------------
 
-def _flight(rms, held=True, outcome="completed", output_mode="attitude", **joint_mode):
+def _flight(rms, held=True, outcome="completed", output_mode="attitude", outcome_kind=None, **joint_mode):
     """A flight's summary as runner.fly returns it (``joint_mode`` only when given)."""
-    return {"rms": dict(rms), "outcome": outcome, "output_mode": output_mode, **joint_mode,
+    kind = outcome_kind or ("completed" if outcome == "completed" else "grasp_timeout")
+    return {"rms": dict(rms), "outcome": outcome, "outcome_kind": kind, "output_mode": output_mode, **joint_mode,
             "grasp": {"triggered": held, "held": held}}
 
 

@@ -3,7 +3,9 @@ success test and its failure kinds, the Wilson interval and the per-controller s
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +22,7 @@ from sim import trials
 from sim.trials import draw_trial, trial_scene, trial_world
 
 CFG = load_vehicle()
+HOVER = Path(__file__).parent.parent / "data" / "hover.toml"
 PICK = load_mission("pick-and-place", vehicle=CFG)
 
 
@@ -54,18 +57,29 @@ def test_the_same_seed_draws_the_same_trial_and_every_draw_lies_in_its_range():
         draw_trial(CFG, scene, 3, truth="my-file.toml")
 
 
-def test_the_object_moves_along_and_across_the_band_and_weighs_its_draw():
-    scene = scene_for(PICK)  # the object lies along world x: the band's long axis is world y
-    base = draw_trial(CFG, scene, 1)
-    cond = type(base)(**{**base.__dict__, "object_offsets_m": ((0.03, -0.01),), "payload_kg": (0.35,)})
+def _band_long_axis_enu(scene) -> np.ndarray:
+    """The band's long axis in the world as the plant computes it (its band frame's x)."""
+    from sim.plant import Plant
+
+    plant = Plant(CFG, scene)
+    trig, rot, omega = plant._pose_terms()
+    _, axes = plant._band_kinematics(trig, rot, omega, *plant._tip_body(trig))
+    return np.array(axes[0], dtype=float)
+
+
+@pytest.mark.parametrize("yaw_rad", [0.0, math.pi / 2, -0.7])
+def test_the_object_moves_along_the_plants_band_axis_and_across_it(yaw_rad):
+    base_scene = scene_for(PICK)
+    scene = base_scene.__class__(**{**base_scene.__dict__, "start_yaw_rad": yaw_rad})
+    cond = type(draw_trial(CFG, scene, 1))(**{**draw_trial(CFG, scene, 1).__dict__,
+                                              "object_offsets_m": ((0.03, -0.01),), "payload_kg": (0.35,)})
     moved = trial_scene(scene, cond).objects[0]
-    x, y, z = scene.objects[0].centre_enu_m
-    assert moved.centre_enu_m == pytest.approx((x - 0.01, y + 0.03, z), abs=1e-12)
-    assert moved.mass_kg == 0.35
-    turned = scene.objects[0].__class__(**{**scene.objects[0].__dict__, "axis_heading_rad": math.pi / 2})
-    scene_turned = scene.__class__(**{**scene.__dict__, "objects": (turned,)})
-    moved = trial_scene(scene_turned, cond).objects[0]
-    assert moved.centre_enu_m == pytest.approx((x - 0.03, y - 0.01, z), abs=1e-12)
+    shift = np.subtract(moved.centre_enu_m, scene.objects[0].centre_enu_m)
+    band_x = _band_long_axis_enu(scene)
+    assert band_x[2] == pytest.approx(0.0, abs=1e-9)  # level on the ground
+    assert shift @ band_x == pytest.approx(0.03, abs=1e-12)  # along the band
+    assert np.cross(band_x, shift)[2] == pytest.approx(0.01, abs=1e-12)  # −10 mm across, on its right
+    assert shift[2] == 0.0 and moved.mass_kg == 0.35
 
 
 def test_the_trial_world_carries_the_draws_and_the_companion_keeps_its_nominal_vehicle():
@@ -75,8 +89,19 @@ def test_the_trial_world_carries_the_draws_and_the_companion_keeps_its_nominal_v
     assert world.cfg.sim.wind.steady_n == cond.draught_n and world.cfg.sim.wind.gust_std_n == cond.gust_std_n
     assert world.truth is cond.truth
     assert world.plant.scene.objects[0].mass_kg == cond.payload_kg[0]
-    assert world.mocap_sensor._forced == list(cond.dropouts_s)
-    assert mission_window_s(PICK) == (0.0, pytest.approx(35.0))  # the steps' durations; waits count 0
+    assert world.mocap_sensor._forced == []  # timed from arming: the mission starts then
+    world.step_to(1.2)
+    world.commander.external_pose(world.mocap())  # arming needs a fresh vision pose
+    world.step_to(1.25)
+    assert world.commander.arm().name == "ACCEPTED"
+    assert world.mocap_sensor._forced == [(pytest.approx(1.25 + a), pytest.approx(1.25 + b)) for a, b in cond.dropouts_s]
+    assert mission_window_s(PICK, CFG) == (0.0, pytest.approx(35.0))  # take-off to the landing, nominally
+
+
+def test_the_dropout_window_covers_a_swoop_flown_at_its_speed():
+    swoop = load_mission("swoop-grasp:case1", vehicle=CFG)
+    _, end = mission_window_s(swoop, CFG)
+    assert end > sum(getattr(step, "duration_s", None) or 0.0 for step in swoop.steps) + 3.0  # the swoop itself
 
 
 def test_a_tray_holds_what_lies_inside_its_turned_outline():
@@ -100,13 +125,15 @@ TRAY = Tray(position_m=(0.5, 0.0), size_m=(0.4, 0.3))
     ("landed_early", {}, TrialFailure.LANDED_EARLY),
 ])
 def test_success_is_completed_held_and_released_over_the_tray(outcome_kind, grasp, expected):
-    assert classify(outcome_kind, grasp, TRAY, grasp_expected=True) is expected
+    assert classify(outcome_kind, grasp, dataclasses.replace(PICK, tray=TRAY)) is expected
 
 
 def test_a_mission_without_a_grasp_succeeds_by_completing_and_fault_names_its_failsafe():
-    assert classify("completed", {}, None, grasp_expected=False) is None
-    assert classify("completed", {"held": True, "released_t_s": 3.0, "object_landed_enu_m": [9, 9, 0]}, None,
-                    grasp_expected=True) is None  # no tray: released is enough
+    hover = load_mission(str(HOVER), vehicle=CFG)
+    assert classify("completed", {}, hover) is None
+    assert classify("takeover", {}, hover) is TrialFailure.TAKEOVER
+    assert classify("completed", {"held": True, "released_t_s": 3.0, "object_landed_enu_m": [9, 9, 0]},
+                    dataclasses.replace(PICK, tray=None)) is None  # no tray: released is enough
     assert failure_key(TrialFailure.FAILSAFE_LAND, "pose lost") == "failsafe_land:pose_lost"
     assert failure_key(TrialFailure.NOT_HELD, None) == "not_held"
 
@@ -126,7 +153,7 @@ def test_chunks_cover_every_trial_once_in_order():
         assert len(parts) <= workers * CHUNKS_PER_WORKER
 
 
-def test_the_controller_summary_counts_failures_and_takes_quantiles_over_finite_rms():
+def test_the_controller_summary_counts_failures_and_takes_quantiles_over_the_successful_trials():
     def record(success, failure, x):
         return {"success": success, "failure": failure, "rms": {key: x for key in DOF_KEYS}}
 
@@ -136,12 +163,12 @@ def test_the_controller_summary_counts_failures_and_takes_quantiles_over_finite_
     s = summarize_controller(records)
     assert (s["trials"], s["success"], s["failures"]) == (7, 4, {"grasp_timeout": 2, "not_held": 1})
     assert s["success_rate"] == pytest.approx(4 / 7) and s["wilson95"] == list(wilson95(4, 7))
-    assert s["rms"]["x_m"] == {"median": 3.5, "p95": pytest.approx(np.percentile([1, 2, 3, 4, 5, 6], 95)), "trials": 6}
+    assert s["rms"]["x_m"] == {"median": 2.5, "p95": pytest.approx(np.percentile([1, 2, 3, 4], 95)), "trials": 4}
 
 
 def test_a_dask_address_is_a_scheduler_url():
     assert dask_address("--dask", "10.0.0.5:8786") == "tcp://10.0.0.5:8786"
-    assert dask_address("--dask", "tls://sched.lab:8786") == "tls://sched.lab:8786"
-    for bad in ("tcp://10.0.0.5", "http://h:8786", "h:99999", ":8786"):
+    assert dask_address("--dask", "tcp://sched.lab:8786 ") == "tcp://sched.lab:8786"
+    for bad in ("tcp://10.0.0.5", "http://h:8786", "tls://h:8786", "h:99999", ":8786", ""):
         with pytest.raises(AerograspError, match="--dask"):
             dask_address("--dask", bad)
