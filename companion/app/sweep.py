@@ -376,15 +376,16 @@ class SweepProgressBar:
 
         bar = self._bars.get(controller)
         if bar is None:
+            self.close()  # the previous controller's bar stays as it ended, one line above
             bar = self._bars[controller] = tqdm(total=trials, desc=f"{controller:>8s}", unit="trial", file=self._stream,
                                                 mininterval=0.2, dynamic_ncols=False, leave=True)
-        bar.update(done - bar.n)
         if done:
-            bar.set_postfix_str(f"success {successes}/{done} ({100.0 * successes / done:.1f} %)", refresh=True)
+            bar.set_postfix_str(f"success {successes}/{done} ({100.0 * successes / done:.1f} %)", refresh=False)
+        bar.update(done - bar.n)  # one redraw, with the new rate
 
     def close(self) -> None:
         for bar in self._bars.values():
-            bar.close()
+            bar.close()  # a closed bar's close does nothing
 
 
 def sweep_table(result: Mapping, paper: Mapping[str, Mapping[str, float]] | None = None) -> str:

@@ -1,6 +1,6 @@
-"""``aerograsp sweep`` end to end: the same trials on one local worker process and on a
-two-worker Dask cluster on loopback give exactly the same per-trial results, and
-``aerograsp run --trial SEED`` flies any of them alone to the same result, with its log and
+"""``aerograsp sweep`` end to end: the same trials on local processes and on a two-worker Dask
+cluster on loopback give exactly the same per-trial results, so do one worker and three, and
+``aerograsp run --trial SEED`` flies any trial alone to the same result, with its log and
 figures."""
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -21,7 +22,7 @@ from companion.core.metrics import DOF_KEYS
 TRIALS = 2
 SWEEP_ARGS = ["sweep", "pick-and-place", "--trials", str(TRIALS), "--controllers", "adaptive", "--seed", "11",
               "--quiet"]
-WORKERS = {"processes": "1", "dask": "2"}  # one worker flies both trials in turn, two fly one each
+HOVER = Path(__file__).parent.parent / "data" / "hover.toml"
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,7 @@ def sweeps(tmp_path_factory):
     out = {}
     for engine in ("processes", "dask"):
         base = tmp_path_factory.mktemp(engine)
-        code = main([*SWEEP_ARGS, "--engine", engine, "--workers", WORKERS[engine], "--out", str(base / "sweep"),
+        code = main([*SWEEP_ARGS, "--engine", engine, "--workers", "2", "--out", str(base / "sweep"),
                      "--json", str(base / "sweep.json")])
         assert code == 0
         out[engine] = (json.loads((base / "sweep.json").read_text()), base / "sweep")
@@ -60,10 +61,21 @@ def test_the_sweep_json_holds_every_key_the_issue_names(sweeps):
 def test_processes_and_a_loopback_dask_cluster_agree_trial_by_trial(sweeps):
     by_processes, _ = sweeps["processes"]
     by_dask, _ = sweeps["dask"]
-    assert (by_processes["workers"], by_dask["workers"]) == (1, 2)
     assert by_dask["engine"] == "dask" and by_dask["dask_address"].startswith("tcp://127.0.0.1:")
     assert by_dask["trials"] == by_processes["trials"]  # every figure of every trial, exactly
     assert by_dask["controllers"] == by_processes["controllers"]
+
+
+def test_one_worker_flying_trials_in_turn_gives_what_a_worker_per_trial_gives(tmp_path):
+    results = {}
+    for workers in ("1", "3"):
+        out = tmp_path / f"workers{workers}"
+        assert main(["sweep", str(HOVER), "--trials", "3", "--controllers", "pid", "--workers", workers, "--quiet",
+                     "--out", str(out)]) == 0
+        results[workers] = json.loads((out / "sweep.json").read_text())
+    assert (results["1"]["workers"], results["3"]["workers"]) == (1, 3)
+    assert results["1"]["trials"] == results["3"]["trials"]
+    assert all(t["success"] for t in results["1"]["trials"])  # a hover has nothing to miss
 
 
 def test_run_trial_flies_a_sweep_trial_alone_to_the_same_result(sweeps, tmp_path):
