@@ -1,7 +1,8 @@
-"""``aerograsp sweep`` end to end: the same trials on local processes and on a two-worker Dask
-cluster on loopback give exactly the same per-trial results, so do one worker and three, and
-``aerograsp run --trial SEED`` flies any trial alone to the same result, with its log and
-figures."""
+"""``aerograsp sweep`` end to end, on the short hover mission (CI's budget): the same trials on
+one local worker process and on a two-worker Dask cluster on loopback give exactly the same
+per-trial results, ``aerograsp run --trial SEED`` flies a trial alone to the same result with
+its log and figures, and Ctrl-C stops a sweep at once. (The grasp and the tray are judged by
+``tests/unit/test_sweep.py``; the README's sweeps fly pick-and-place.)"""
 
 from __future__ import annotations
 
@@ -19,10 +20,10 @@ from companion.app.cli import main
 from companion.app.sweep import trial_seed
 from companion.core.metrics import DOF_KEYS
 
-TRIALS = 2
-SWEEP_ARGS = ["sweep", "pick-and-place", "--trials", str(TRIALS), "--controllers", "adaptive", "--seed", "11",
-              "--quiet"]
 HOVER = Path(__file__).parent.parent / "data" / "hover.toml"
+TRIALS = 3
+SWEEP_ARGS = ["sweep", str(HOVER), "--trials", str(TRIALS), "--controllers", "pid", "--seed", "11", "--quiet"]
+WORKERS = {"processes": "1", "dask": "2"}  # one worker flies every trial in turn, two share them
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +31,7 @@ def sweeps(tmp_path_factory):
     out = {}
     for engine in ("processes", "dask"):
         base = tmp_path_factory.mktemp(engine)
-        code = main([*SWEEP_ARGS, "--engine", engine, "--workers", "2", "--out", str(base / "sweep"),
+        code = main([*SWEEP_ARGS, "--engine", engine, "--workers", WORKERS[engine], "--out", str(base / "sweep"),
                      "--json", str(base / "sweep.json")])
         assert code == 0
         out[engine] = (json.loads((base / "sweep.json").read_text()), base / "sweep")
@@ -40,9 +41,9 @@ def sweeps(tmp_path_factory):
 def test_the_sweep_json_holds_every_key_the_issue_names(sweeps):
     result, directory = sweeps["processes"]
     assert {"mission", "truth", "seed", "engine", "wall_time_s", "sim_time_s", "controllers", "trials"} <= result.keys()
-    assert (result["mission"], result["truth"], result["seed"], result["engine"]) == ("pick-and-place", "randomized",
-                                                                                     11, "processes")
-    summary = result["controllers"]["adaptive"]
+    assert (result["mission"], result["truth"], result["seed"], result["engine"]) == ("hover", "randomized", 11,
+                                                                                     "processes")
+    summary = result["controllers"]["pid"]
     assert {"trials", "success", "success_rate", "wilson95", "failures", "rms"} <= summary.keys()
     assert summary["trials"] == TRIALS and set(summary["rms"]) == set(DOF_KEYS)
     assert summary["success"] == sum(t["success"] for t in result["trials"])
@@ -51,43 +52,30 @@ def test_the_sweep_json_holds_every_key_the_issue_names(sweeps):
     for k, trial in enumerate(result["trials"]):
         assert trial["seed"] == trial_seed(11, k) and trial["index"] == k
         assert {"controller", "seed", "outcome", "held", "success", "rms", "truth"} <= trial.keys()
-        assert trial["truth"]["seed"] == trial["seed"] and len(trial["truth"]["object_offset_along_across_mm"]) == 1
-        assert trial["success"] == (trial["failure"] is None)
+        assert trial["truth"]["seed"] == trial["seed"] and trial["truth"]["object_offset_along_across_mm"] == []
+        assert trial["success"] == (trial["failure"] is None) == (trial["outcome_kind"] == "completed")
     for name in ("sweep.json", "sweep_table.txt", "success_rate.png", "rms_distributions.png"):
         assert (directory / name).stat().st_size > 0
     assert "Wilson 95 %" in (directory / "sweep_table.txt").read_text()
 
 
-def test_processes_and_a_loopback_dask_cluster_agree_trial_by_trial(sweeps):
+def test_one_process_and_a_loopback_dask_cluster_agree_trial_by_trial(sweeps):
     by_processes, _ = sweeps["processes"]
     by_dask, _ = sweeps["dask"]
+    assert (by_processes["workers"], by_dask["workers"]) == (1, 2)
     assert by_dask["engine"] == "dask" and by_dask["dask_address"].startswith("tcp://127.0.0.1:")
     assert by_dask["trials"] == by_processes["trials"]  # every figure of every trial, exactly
     assert by_dask["controllers"] == by_processes["controllers"]
 
 
-def test_one_worker_flying_trials_in_turn_gives_what_a_worker_per_trial_gives(tmp_path):
-    results = {}
-    for workers in ("1", "3"):
-        out = tmp_path / f"workers{workers}"
-        assert main(["sweep", str(HOVER), "--trials", "3", "--controllers", "pid", "--workers", workers, "--quiet",
-                     "--out", str(out)]) == 0
-        results[workers] = json.loads((out / "sweep.json").read_text())
-    assert (results["1"]["workers"], results["3"]["workers"]) == (1, 3)
-    assert results["1"]["trials"] == results["3"]["trials"]
-    assert all(t["success"] for t in results["1"]["trials"])  # a hover has nothing to miss
-
-
 def test_run_trial_flies_a_sweep_trial_alone_to_the_same_result(sweeps, tmp_path):
-    trial = sweeps["processes"][0]["trials"][1]
-    code = main(["run", "pick-and-place", "--trial", str(trial["seed"]), "--quiet", "--out", str(tmp_path / "run"),
-                 "--json", str(tmp_path / "run.json")])
+    trial = sweeps["processes"][0]["trials"][2]
+    code = main(["run", str(HOVER), "--trial", str(trial["seed"]), "--controller", "pid", "--quiet",
+                 "--out", str(tmp_path / "run"), "--json", str(tmp_path / "run.json")])
     summary = json.loads((tmp_path / "run.json").read_text())
-    assert code == (0 if summary["outcome"] == "completed" else 6)
+    assert code == (0 if summary["outcome_kind"] == "completed" else 6)
     assert summary["seed"] == trial["seed"] and summary["outcome"] == trial["outcome"]
-    assert summary["grasp"]["t_s"] == trial["grasp_t_s"] and summary["grasp"]["released_t_s"] == trial["released_t_s"]
-    assert summary["grasp"]["held"] == trial["held"]
-    assert summary["grasp"]["object_landed_enu_m"] == trial["object_landed_enu_m"]
+    assert summary["sim_time_s"] == trial["sim_time_s"]  # the same ticks, to the last
     assert summary["rms"] == trial["rms"]  # bit for bit: the same flight, with a log
     assert summary["trial"]["success"] == trial["success"] and summary["trial"]["failure"] == trial["failure"]
     assert {k: v for k, v in summary["trial"].items() if k not in ("success", "failure")} == trial["truth"]
@@ -97,10 +85,10 @@ def test_run_trial_flies_a_sweep_trial_alone_to_the_same_result(sweeps, tmp_path
 def test_ctrl_c_stops_a_sweep_at_once_with_its_workers(tmp_path):
     """The terminal's SIGINT reaches the whole process group: the workers leave it to the sweep,
     which stops them without waiting for the trials under way and exits 130 in one line."""
-    process = subprocess.Popen([sys.executable, "-m", "companion.app.cli", *SWEEP_ARGS, "--trials", "4",
-                                "--out", str(tmp_path / "sweep")],
+    process = subprocess.Popen([sys.executable, "-m", "companion.app.cli", *SWEEP_ARGS, "--trials", "40",
+                                "--workers", "2", "--out", str(tmp_path / "sweep")],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    time.sleep(6.0)  # the workers are flying their first trials (each takes over 10 s)
+    time.sleep(4.0)  # the workers are flying (forty trials take over a minute)
     os.killpg(process.pid, signal.SIGINT)
     _, err = process.communicate(timeout=20)
     assert process.returncode == 130 and "interrupted" in err and "Traceback" not in err, err
