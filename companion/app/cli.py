@@ -90,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--controllers", default="adaptive,asmc,pid", help="comma-separated (default adaptive,asmc,pid)")
     swp.add_argument("--engine", choices=SWEEP_ENGINES,
                      help="processes (default: local worker processes) or dask (a local cluster on loopback, or --dask)")
-    swp.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786")
+    swp.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://scheduler.example:8786")
     swp.add_argument("--workers", type=int, help="local worker processes (default: this computer's cores)")
     swp.add_argument("--json", type=Path, help=JSON_HELP)
     swp.add_argument("--quiet", action="store_true", help="no progress bars")

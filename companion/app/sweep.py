@@ -298,7 +298,7 @@ def dask_address(flag: str, value: str) -> str:
         text = DASK_SCHEME + text
     host, sep, port = text.split("://", 1)[1].rpartition(":")
     if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
-        raise field_error(flag, value, "must be HOST:PORT with a port within [1, 65535], e.g. tcp://10.0.0.5:8786")
+        raise field_error(flag, value, "must be HOST:PORT with a port within [1, 65535], e.g. tcp://scheduler.example:8786")
     return text
 
 

@@ -167,8 +167,8 @@ def test_the_controller_summary_counts_failures_and_takes_quantiles_over_the_suc
 
 
 def test_a_dask_address_is_a_scheduler_url():
-    assert dask_address("--dask", "10.0.0.5:8786") == "tcp://10.0.0.5:8786"
+    assert dask_address("--dask", "scheduler.example:8786") == "tcp://scheduler.example:8786"
     assert dask_address("--dask", "tcp://sched.lab:8786 ") == "tcp://sched.lab:8786"
-    for bad in ("tcp://10.0.0.5", "http://h:8786", "tls://h:8786", "h:99999", ":8786", ""):
+    for bad in ("tcp://scheduler.example", "http://h:8786", "tls://h:8786", "h:99999", ":8786", ""):
         with pytest.raises(AerograspError, match="--dask"):
             dask_address("--dask", bad)
