@@ -235,15 +235,68 @@ class JointsConfig(Section):
                 raise field_error(f"{section_path(self)}direction[{i}]", sign, "must be 1 or -1")
 
 
+GAIN_KINDS = ("proportional", "derivative", "integral", "adaptive_rate", "leakage", "boundary_layer")
+POSITION_ROWS = (0, 1, 2)  # x, y, z of an 8-DOF gain vector (companion.types.Chi)
+
+
+@dataclass(frozen=True)
+class TuningDim:
+    """One dimension of a controller's gain search (``aerograsp tune``): a factor on the shipped
+    value of the gains field ``field`` (on its entries ``rows``; None: all of them), searched on a
+    log scale within [lo, hi]. ``kind`` (GAIN_KINDS) is what the gain does, so that the search
+    spaces of different controllers can be seen to cover the same kinds."""
+
+    name: str
+    kind: str
+    field: str
+    lo: float
+    hi: float
+    rows: tuple[int, ...] | None = None
+
+
+def scaled_gains(section: Any, factors: Mapping[str, float]) -> Any:
+    """A validated copy of a gains section with each of its ``search_space`` factors applied (a
+    missing factor is 1); an unknown name, a non-finite factor or one outside its bounds raises."""
+    space = {dim.name: dim for dim in type(section).search_space}
+    for name in factors:
+        if name not in space:
+            raise ConfigError(f"gain factor {name!r}: not in the {type(section).__name__} search space "
+                              f"(one of {', '.join(space)})")
+    changes: dict[str, Any] = {}
+    for name, dim in space.items():
+        factor = finite_float(f"gain factor {name}", factors.get(name, 1.0))
+        if not dim.lo <= factor <= dim.hi:
+            raise field_error(f"gain factor {name}", factor, f"must be within [{dim.lo:g}, {dim.hi:g}]")
+        value = changes.get(dim.field, getattr(section, dim.field))
+        if isinstance(value, tuple):
+            value = tuple(v * factor if dim.rows is None or i in dim.rows else v for i, v in enumerate(value))
+        else:
+            value = value * factor
+        changes[dim.field] = value
+    return with_changes(section, **changes)
+
+
 @dataclass(frozen=True)
 class AdaptiveGains(Section):
     """The paper's gains (section IV, used in all experiments)."""
+
+    # Φ sets the P/D ratio of s = ė + Φe, Λ its derivative gain; ν is the leakage and γ the rate
+    # of K̂ (K̂ settles at γ‖s‖‖ξ‖ⁱ/νi); δ is the boundary layer of s/√(‖s‖²+δ)
+    search_space: typing.ClassVar[tuple[TuningDim, ...]] = (
+        TuningDim("phi_position", "proportional", "phi", 0.25, 4.0, POSITION_ROWS),
+        TuningDim("lam_position", "derivative", "lam", 0.25, 4.0, POSITION_ROWS),
+        TuningDim("adaptation_rate", "adaptive_rate", "adaptation_rate", 0.1, 10.0),
+        TuningDim("leakage", "leakage", "nu", 0.1, 10.0),
+        TuningDim("boundary_layer", "boundary_layer", "delta", 0.1, 10.0),
+    )
 
     phi: tuple[float, ...] = spec((1.0, 1.0, 1.2, 1.1, 1.1, 1.0, 1.2, 1.2), lo=1e-6, hi=1e3, basis="SRC")
     lam: tuple[float, ...] = spec((2.0, 2.0, 3.5, 1.5, 1.5, 1.2, 3.0, 3.0), lo=0.0, hi=1e4, basis="SRC")
     k_hat0: tuple[float, ...] = spec((0.1, 0.1, 0.1), lo=1e-9, hi=1e4, basis="SRC", doc="K̂0(0), K̂1(0), K̂2(0) > 0")
     nu: tuple[float, ...] = spec((2.0, 5.0, 5.0), lo=1e-6, hi=1e4, basis="SRC")
     delta: float = spec(0.1, lo=1e-9, hi=10.0, basis="SRC")
+    adaptation_rate: float = spec(1.0, lo=0.0, hi=1e4, basis="SRC", doc="γ in dK̂i/dt = γ‖s‖‖ξ‖ⁱ − νiK̂i: 1 is the "
+                                  "printed law; the tuner's adaptive-rate dimension (ν is its leakage)")
     weight_feedforward: bool = spec(True, basis="ASM", doc="departure 1: m̂·g along world z")
     attitude_from_force: bool = spec(True, basis="ASM", doc="departure 2: u1, φd, θd from the world force (off: the mission's roll/pitch, which cannot translate)")
     k_hat_max: float = spec(1e3, lo=1.0, hi=1e9, basis="ASM", doc="anti-windup clamp while saturated")
@@ -265,16 +318,36 @@ class AdaptiveGains(Section):
 class AsmcGains(Section):
     """Reconstruction of the baseline [liang2022adaptive]; see companion/core/control/asmc.py."""
 
+    # the paper law's dimensions, kind for kind: ε = √δ, so ε's factors are the square roots of δ's
+    search_space: typing.ClassVar[tuple[TuningDim, ...]] = (
+        TuningDim("phi_position", "proportional", "phi_scale", 0.25, 4.0),
+        TuningDim("lam_position", "derivative", "lam_scale", 0.25, 4.0),
+        TuningDim("adaptation_rate", "adaptive_rate", "gamma", 0.1, 10.0),
+        TuningDim("leakage", "leakage", "sigma", 0.1, 10.0),
+        TuningDim("boundary_layer", "boundary_layer", "epsilon", 10 ** -0.5, 10 ** 0.5),
+    )
+
     variant: str = spec("model", choices=("model", "inertia"), basis="ASM")
     epsilon: float = spec(0.316, lo=1e-6, hi=10.0, basis="DER", doc="√δ")
     gamma: tuple[float, ...] = spec((2.0,) * 8, lo=0.0, hi=1e4, basis="ASM")
     sigma: tuple[float, ...] = spec((0.5,) * 8, lo=0.0, hi=1e4, basis="ASM")
     k_hat0: tuple[float, ...] = spec((0.1,) * 8, lo=1e-9, hi=1e4, basis="ASM")
+    phi_scale: float = spec(1.0, lo=1e-3, hi=1e3, basis="ASM", doc="× the shared Φ on x, y, z: 1 keeps the tuning "
+                            "rule's shared sliding variable (a tuned gain set may move it)")
+    lam_scale: float = spec(1.0, lo=1e-3, hi=1e3, basis="ASM", doc="× the shared Λ (K) on x, y, z, as phi_scale")
 
 
 @dataclass(frozen=True)
 class PidGains(Section):
     """A PX4-style cascade (position P → velocity PID → attitude), PX4's default magnitudes."""
+
+    # a PID has no adaptation and no boundary layer: its kinds are P, D (the velocity loop's P
+    # acts on the position error's rate) and I
+    search_space: typing.ClassVar[tuple[TuningDim, ...]] = (
+        TuningDim("pos_p", "proportional", "pos_p", 0.25, 4.0),
+        TuningDim("vel_p", "derivative", "vel_p", 0.25, 4.0),
+        TuningDim("vel_i", "integral", "vel_i", 0.1, 10.0),
+    )
 
     pos_p: tuple[float, ...] = spec((0.95, 0.95, 1.0), lo=0.0, hi=100.0, basis="SRC", doc="MPC_XY_P, MPC_Z_P")
     vel_p: tuple[float, ...] = spec((1.8, 1.8, 4.0), lo=0.0, hi=100.0, basis="SRC", doc="MPC_XY_VEL_P_ACC, MPC_Z_VEL_P_ACC")

@@ -35,8 +35,13 @@ EXIT_CODES = {0: "success", 1: "refused or failed (the daemon said no; an unexpe
               7: "no daemon on the control socket", 8: "report: not a readable flight log", 130: "interrupted"}
 
 
+GAINS_HELP = ("the controller's gains: paper (the vehicle file's: the printed ones), tuned-<controller> (a set "
+              "shipped from `aerograsp tune`) or a gains file")
+
+
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
+    p.add_argument("--gains", help=GAINS_HELP)
     p.add_argument("--seed", type=int, help=f"seed of every random process in the simulator (0…{SEED_MAX}; default 0)")
     p.add_argument("--truth", help=TRUTH_HELP)
     p.add_argument("--out", type=Path, help="run directory for the log, summary and figures (default: runs/<mission>-<controller>-seed<N>)")
@@ -100,6 +105,31 @@ def build_parser() -> argparse.ArgumentParser:
                                                           "seed) or nominal")
     swp.add_argument("--out", type=Path, help="directory for sweep.json, the table and the figures "
                                               "(default: runs/sweep-<mission>-seed<N>)")
+    swp.add_argument("--gains", help=GAINS_HELP)
+
+    tun = sub.add_parser("tune", help="search a controller's gains (Optuna) on randomized trials, judged on held-out ones")
+    tun.add_argument("controller", choices=CONTROLLERS)
+    tun.add_argument("--mission", default="pick-and-place", help="the mission its trials fly (default pick-and-place)")
+    tun.add_argument("--budget", type=int, default=16, help="evaluations of the search (default 16)")
+    tun.add_argument("--trials-per-eval", type=int, default=8,
+                     help="randomized training trials per evaluation, the same ones every time (default 8)")
+    tun.add_argument("--seed", type=int, default=0,
+                     help=f"the training trials' sweep seed, and the sampler's (0…{SEED_MAX}; default 0)")
+    tun.add_argument("--heldout-trials", type=int, default=40, help="held-out trials the result is judged on (default 40)")
+    tun.add_argument("--heldout-seed", type=int, help="the held-out trials' sweep seed (default: --seed + 1)")
+    tun.add_argument("--truth", choices=TRUTH_KINDS, help="each trial's vehicle: randomized (the default) or nominal")
+    tun.add_argument("--gains", help="the gains the search's factors scale (default paper)")
+    tun.add_argument("--engine", choices=SWEEP_ENGINES, help="as sweep's: processes (default) or dask")
+    tun.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://scheduler.example:8786")
+    tun.add_argument("--workers", type=int, help="local worker processes (default: this computer's cores)")
+    tun.add_argument("--storage", metavar="URL", help="the study's database (default: sqlite in --out, so that an "
+                                                      "interrupted search resumes; an RDB URL shares one study "
+                                                      "between machines)")
+    tun.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
+    tun.add_argument("--json", type=Path, help=JSON_HELP)
+    tun.add_argument("--quiet", action="store_true", help="no progress bar")
+    tun.add_argument("--out", type=Path, help="directory for the study, tune.json, the table and the tuned gains file "
+                                              "(default: runs/tune-<controller>-<mission>-seed<N>)")
 
     sub.add_parser("missions", help="list the built-in missions")
     val = sub.add_parser("validate", help="check a mission file against the schema")
@@ -210,13 +240,16 @@ def _check_args(args: argparse.Namespace) -> None:
         if args.truth not in (None, *TRUTH_KINDS):
             raise field_error("--truth", args.truth, "must be randomized or nominal with --trial")
         args.backend = "sim"
-    if args.command == "sweep":
+    if args.command in ("sweep", "tune"):
         from companion.app.sweep import MAX_TRIALS, max_workers
 
         for flag, limit in (("trials", MAX_TRIALS), ("workers", max_workers())):
-            value = getattr(args, flag)
+            value = getattr(args, flag, None)
             if value is not None and not 1 <= value <= limit:
                 raise field_error(f"--{flag}", value, f"must be an integer within [1, {limit}]")
+    heldout_seed = getattr(args, "heldout_seed", None)
+    if heldout_seed is not None and not 0 <= heldout_seed <= SEED_MAX:
+        raise field_error("--heldout-seed", heldout_seed, f"must be an integer within [0, {SEED_MAX}]")
     lines = getattr(args, "lines", None)
     if lines is not None and not 1 <= lines <= 1000:
         raise field_error("--lines", lines, "must be an integer within [1, 1000]")
@@ -250,6 +283,8 @@ def _dispatch(args: argparse.Namespace) -> tuple[int, object]:
         return 0, runner.compare_command(args)
     if args.command == "sweep":
         return 0, runner.sweep_command(args)
+    if args.command == "tune":
+        return 0, runner.tune_command(args)
     if args.command == "missions":
         from missions import builtin_missions
 

@@ -29,6 +29,7 @@ from companion.app.report import (DOF_KEYS, RUN_LOG_NAME, closed_by_of, comparis
                      report_from_logs)
 from companion.app.report import paper_rows as _paper_rows
 from companion.app.outputs import prepare_output_dir, shipped_dir
+from companion.app.gains import PAPER_GAINS, TUNED_PREFIX, GainSet, apply_gains
 from companion.app.wiring import Backend, open_backend, simulated_truth, trial_backend, trial_conditions
 
 RUNS_DIR = Path("runs")
@@ -58,7 +59,7 @@ def _choose_backend(requested: str, cfg: VehicleConfig, site: SiteConfig, say: C
 def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = "adaptive", seed: int = 0,
         out_dir: Path | None = None, realtime: bool = False, progress: Callable[[dict], None] | None = None,
         site: SiteConfig | None = None, truth: str = "randomized", live: tuple[str, int] | None = None,
-        say: Callable[[str], None] = print, trial: int | None = None) -> dict:
+        say: Callable[[str], None] = print, trial: int | None = None, gains: GainSet = PAPER_GAINS) -> dict:
     """Fly one mission on a backend and write its run directory; returns the summary. ``truth``
     is the simulated vehicle's (``--truth``); the hardware has its own. ``live`` (host, port)
     serves the flight to Foxglove while it flies. ``trial`` (a trial seed, sim only) flies that
@@ -82,7 +83,7 @@ def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = 
             stack.enter_context(open_backend(backend, cfg, mission, seed=seed, realtime=realtime, site=site,
                                              truth=vehicle_truth))
         summary = asyncio.run(_fly_with_signals(be, cfg, mission, controller=controller, seed=seed, run_dir=out_dir,
-                                                progress=progress, live=view))
+                                                progress=progress, live=view, gains=gains))
     if conditions is not None:
         summary["trial"] = {**conditions.summary(cfg), **_trial_verdict(summary, mission)}
         (out_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
@@ -124,7 +125,8 @@ async def _fly_with_signals(be: Backend, cfg: VehicleConfig, mission, **kwargs) 
 async def fly_session(be: Backend, cfg: VehicleConfig, mission, *, controller: str, seed: int, run_dir: Path,
                       progress: Callable[[dict], None] | None = None,
                       started: Callable[[FlightSession], None] | None = None,
-                      ended: Callable[[], None] | None = None, live: LiveView | None = None) -> dict:
+                      ended: Callable[[], None] | None = None, live: LiveView | None = None,
+                      gains: GainSet = PAPER_GAINS) -> dict:
     """Fly one :class:`FlightSession` on an open backend (``mission`` None: a takeover) and write
     its run directory — ``flight.mcap``, ``summary.json`` and the figures — as ``run``,
     ``compare`` and the daemon all do; returns the summary. ``started`` is handed the session
@@ -137,7 +139,7 @@ async def fly_session(be: Backend, cfg: VehicleConfig, mission, *, controller: s
     truth_summary = be.truth_summary(cfg)
     metadata = {"mission": mission_id, "controller": controller, "backend": be.name, "seed": seed,
                 "output_mode": cfg.control.output_mode, "joint_mode": cfg.joints.mode, "software": __version__,
-                "vehicle": cfg.name, "takeover": takeover}
+                "vehicle": cfg.name, "takeover": takeover, "gains": gains.name}
     if truth_summary is not None:
         metadata["truth"] = truth_summary["kind"]
     log = FlightLog(log_path, metadata=metadata, scene=LogScene.of(cfg, mission), truth_objects=be.object_truth,
@@ -159,6 +161,7 @@ async def fly_session(be: Backend, cfg: VehicleConfig, mission, *, controller: s
                         output_mode=cfg.control.output_mode, joint_mode=cfg.joints.mode, seed=seed,
                         wall_time_s=time.monotonic() - wall0, log_path=log_path, truth=truth_summary)
     summary["takeover"] = takeover
+    summary["gains"] = gains.as_dict()
     if log.failure is not None:  # the flight flew; its log stopped short
         summary["log_error"] = log.failure
     if log.dropped:
@@ -185,6 +188,7 @@ def summarize(result: RunResult, *, mission: str, backend: str, controller: str,
         "grasp": {"triggered": grasp["triggered"], "t_s": grasp["t_s"], "offset_mm": grasp["offset_mm"],
                   "held": grasp["held"], "released_t_s": grasp["released_t_s"], "broke_away": grasp.get("broke_away"),
                   "object_landed_enu_m": grasp.get("object_landed_enu_m")},
+        "saturated_fraction": result.saturated_fraction,
         "loop": {"rate_hz": result.loop.rate_hz, "ticks": result.loop.ticks, "overruns": result.loop.overruns},
         "truth": truth,
         "log": str(log_path),
@@ -260,8 +264,18 @@ def parse_controllers(flag: str, text: str) -> tuple[str, ...]:
     return names
 
 
+def vehicle_with_gains(args, controllers: tuple[str, ...]) -> tuple[VehicleConfig, GainSet]:
+    """The vehicle of ``--vehicle`` with the gain set of ``--gains``, which must be for one of the
+    ``controllers`` that will fly."""
+    cfg, gains = apply_gains(load_vehicle(args.vehicle), "--gains", args.gains)
+    if gains.controller is not None and gains.controller not in controllers:
+        raise field_error("--gains", args.gains, f"holds the {gains.controller} controller's gains, and only "
+                                                 f"{', '.join(controllers)} fly here")
+    return cfg, gains
+
+
 def run_command(args) -> dict:
-    cfg = load_vehicle(args.vehicle)
+    cfg, gains = vehicle_with_gains(args, (args.controller,))
     from missions import load_mission
 
     mission = load_mission(args.mission, vehicle=cfg)
@@ -276,7 +290,7 @@ def run_command(args) -> dict:
         realtime = True
     summary = fly(cfg, mission, backend=backend, controller=args.controller, seed=args.seed, out_dir=args.out,
                   realtime=realtime, progress=None if args.quiet else _progress_printer(), site=args.site_config,
-                  truth=args.truth or "randomized", live=live, trial=args.trial)
+                  truth=args.truth or "randomized", live=live, trial=args.trial, gains=gains)
     _print_summary(summary)
     return summary
 
@@ -287,16 +301,12 @@ def sweep_command(args) -> dict:
     from companion.app import sweep
     from missions import load_mission
 
-    cfg = load_vehicle(args.vehicle)
+    controllers = parse_controllers("--controllers", args.controllers)
+    cfg, gains = vehicle_with_gains(args, controllers)
     mission = load_mission(args.mission, vehicle=cfg)
-    plan = sweep.SweepPlan(cfg=cfg, mission=mission, controllers=parse_controllers("--controllers", args.controllers),
-                           trials=args.trials, seed=args.seed, truth=args.truth or "randomized")
-    engine_name = args.engine or ("dask" if args.dask is not None else "processes")
-    if args.dask is not None and engine_name != "dask":
-        raise ConfigError(f"--dask = {args.dask!r}: names a Dask scheduler, so --engine must be dask (got {engine_name})")
-    address = sweep.dask_address("--dask", args.dask) if args.dask is not None else None
-    if address is not None and args.workers is not None:
-        raise ConfigError(f"--workers = {args.workers}: sizes a local cluster; the one at --dask has its own workers")
+    plan = sweep.SweepPlan(cfg=cfg, mission=mission, controllers=controllers, trials=args.trials, seed=args.seed,
+                           truth=args.truth or "randomized")
+    engine_name, address = _engine_choice(args)
     out = prepare_output_dir("--out", args.out if args.out is not None else
                              RUNS_DIR / f"sweep-{mission.id.replace(':', '-')}-seed{args.seed}")
     bar = sweep.SweepProgressBar() if not args.quiet else None
@@ -306,6 +316,7 @@ def sweep_command(args) -> dict:
     finally:
         if bar is not None:
             bar.close()
+    result["gains"] = gains.as_dict()
     paper = _paper_rows(mission.id)
     table = sweep.sweep_table(result, paper)
     (out / sweep.TABLE_FILE).write_text(table, encoding="utf-8")
@@ -320,12 +331,61 @@ def sweep_command(args) -> dict:
     return result
 
 
-def compare_command(args) -> dict:
-    cfg = load_vehicle(args.vehicle)
+def _engine_choice(args) -> tuple[str, str | None]:
+    """(the sweep engine's name, the Dask scheduler's address or None) of ``--engine``, ``--dask``, ``--workers``."""
+    from companion.app import sweep
+
+    engine_name = args.engine or ("dask" if args.dask is not None else "processes")
+    if args.dask is not None and engine_name != "dask":
+        raise ConfigError(f"--dask = {args.dask!r}: names a Dask scheduler, so --engine must be dask (got {engine_name})")
+    address = sweep.dask_address("--dask", args.dask) if args.dask is not None else None
+    if address is not None and args.workers is not None:
+        raise ConfigError(f"--workers = {args.workers}: sizes a local cluster; the one at --dask has its own workers")
+    return engine_name, address
+
+
+def tune_command(args) -> dict:
+    """The gain search of companion/app/tune.py; writes the study, ``tune.json``, the table and the
+    tuned gains file to the run directory and returns the JSON document."""
+    from companion.app import sweep, tune
     from missions import load_mission
 
+    cfg, base_gains = vehicle_with_gains(args, (args.controller,))
     mission = load_mission(args.mission, vehicle=cfg)
+    heldout_seed = args.heldout_seed if args.heldout_seed is not None else tune.default_heldout_seed(args.seed)
+    setup = tune.TuneSetup(controller=args.controller, cfg=cfg, base_gains=base_gains, mission=mission,
+                           budget=args.budget, trials_per_eval=args.trials_per_eval, seed=args.seed,
+                           heldout_trials=args.heldout_trials, heldout_seed=heldout_seed,
+                           truth=args.truth or "randomized")
+    engine_name, address = _engine_choice(args)
+    out = prepare_output_dir("--out", args.out if args.out is not None else
+                             RUNS_DIR / f"tune-{args.controller}-{mission.id.replace(':', '-')}-seed{args.seed}")
+    storage = args.storage or f"sqlite:///{(out / tune.STUDY_FILE).resolve()}"
+    bar = tune.TuneProgressBar(args.controller) if not args.quiet else None
+    try:
+        with sweep.engine_for(engine_name, args.workers, address) as engine:
+            result = tune.tune(setup, tune.sweep_evaluator(setup, engine), storage, bar,
+                               local_storage=args.storage is None)
+    finally:
+        if bar is not None:
+            bar.close()
+    result["engine"], result["workers"], result["storage"] = engine_name, engine.workers, storage
+    gains_file = tune.write_tuned_gains(result, setup, out / f"{TUNED_PREFIX}{args.controller}.toml")
+    result["gains_file"] = str(gains_file)
+    table = tune.tune_table(result)
+    (out / tune.TABLE_FILE).write_text(table, encoding="utf-8")
+    (out / tune.TUNE_FILE).write_text(dumps_json_safe(result, indent=2), encoding="utf-8")
+    print(table, end="")
+    print(f"tuned gains: {gains_file} (fly them with --gains {gains_file}) · run directory: {out}")
+    return result
+
+
+def compare_command(args) -> dict:
+    from missions import load_mission
+
     controllers = parse_controllers("--controllers", args.controllers)
+    cfg, gains = vehicle_with_gains(args, controllers)
+    mission = load_mission(args.mission, vehicle=cfg)
     base = args.out or RUNS_DIR / f"compare-{mission.id.replace(':', '-')}-seed{args.seed}"
     grasp_expected = mission.expects_grasp
     flights = {}
@@ -333,7 +393,7 @@ def compare_command(args) -> dict:
         with MissionProgressBar(mission, controller) as bar:
             flights[controller] = fly(cfg, mission, backend="sim", controller=controller, seed=args.seed,
                                       out_dir=base / controller, progress=bar, truth=args.truth or "randomized",
-                                      say=bar.write)
+                                      say=bar.write, gains=gains)
             held = ((" · object held" if flights[controller]["grasp"]["held"] else " · object NOT held")
                     if grasp_expected else "")
             bar.finish(f"{flights[controller]['outcome']}{held}")

@@ -137,7 +137,7 @@ class SweepPlan:
 
 def trial_record(*, controller: str, index: int, seed: int, outcome: str, outcome_kind: str | None,
                  outcome_fault: str | None, grasp: Mapping, rms: Mapping[str, float], sim_time_s: float,
-                 truth: Mapping, mission, error: str | None = None) -> dict:
+                 truth: Mapping, mission, saturated_fraction: float = math.nan, error: str | None = None) -> dict:
     """One trial's result as the sweep's JSON keeps it (``error``: why it could not fly; its
     ``outcome_kind`` is then None)."""
     failure = TrialFailure.ERROR if error is not None else classify(outcome_kind, grasp, mission)
@@ -148,7 +148,7 @@ def trial_record(*, controller: str, index: int, seed: int, outcome: str, outcom
                                                              and mission.tray.holds(landed)),
             "success": failure is None, "failure": None if failure is None else failure_key(failure, outcome_fault),
             "grasp_t_s": grasp.get("t_s"), "released_t_s": grasp.get("released_t_s"), "object_landed_enu_m": landed,
-            "sim_time_s": sim_time_s, "rms": {key: float(rms.get(key, math.nan)) for key in DOF_KEYS}, "truth": dict(truth),
+            "sim_time_s": sim_time_s, "saturated_fraction": saturated_fraction, "rms": {key: float(rms.get(key, math.nan)) for key in DOF_KEYS}, "truth": dict(truth),
             **extra}
 
 
@@ -170,7 +170,7 @@ def fly_trial(plan: SweepPlan, controller: str, index: int) -> dict:
     return trial_record(controller=controller, index=index, seed=seed, outcome=result.outcome,
                         outcome_kind=result.outcome_kind, outcome_fault=result.outcome_fault,
                         grasp={**result.grasp, **backend.grasp_truth()}, rms=result.rms, sim_time_s=result.sim_time_s,
-                        truth=truth, mission=mission)
+                        truth=truth, mission=mission, saturated_fraction=result.saturated_fraction)
 
 
 def fly_chunk(plan: SweepPlan, controller: str, indices: Sequence[int]) -> list[dict]:

@@ -71,6 +71,7 @@ class RunResult:
     chi_true: np.ndarray | None
     tracked: np.ndarray
     failsafe_history: list = field(default_factory=list)
+    saturated_fraction: float = math.nan  # of the ticks the controller commanded: its command saturated
 
 
 async def start_devices(ports: Ports, stack: contextlib.AsyncExitStack) -> None:
@@ -118,6 +119,8 @@ class FlightSession:
         self._rows_ref: list[np.ndarray] = []
         self._rows_true: list[np.ndarray] = []
         self._rows_tracked: list[bool] = []
+        self._controlled_ticks = 0
+        self._saturated_ticks = 0
         self._land_request: str | None = None
         self._refused: list[safety.Fault] = []  # this tick's commands a device refused: next tick's faults
         self._last_t_s = math.nan
@@ -292,6 +295,9 @@ class FlightSession:
         self._rows_chi.append(row.estimate.chi.copy())
         self._rows_ref.append(row.chi_ref)
         self._rows_tracked.append(row.tracked)
+        if row.control is not None:
+            self._controlled_ticks += 1
+            self._saturated_ticks += bool(np.any(row.control.diagnostics.get("saturated", False)))
         if true_chi is not None:
             self._rows_true.append(np.asarray(true_chi, dtype=float).copy())
         if self.log is not None:
@@ -320,4 +326,5 @@ class FlightSession:
             rms=rms_per_dof(chi, ref, tracked) if tracked.any() else {},
             grasp=dict(flight.grasp), events=self.events, t_s=np.array(self._rows_t), chi=chi, chi_ref=ref,
             chi_true=np.array(self._rows_true) if self._rows_true else None, tracked=tracked,
-            failsafe_history=list(flight.failsafe.history))
+            failsafe_history=list(flight.failsafe.history),
+            saturated_fraction=self._saturated_ticks / self._controlled_ticks if self._controlled_ticks else math.nan)

@@ -385,6 +385,7 @@ class PaperAdaptation:
     def __init__(self, gains: AdaptiveGains, batch_shape: tuple[int, ...] = ()):
         self._k_initial = np.array(gains.k_hat0)
         self._integrator = LeakyGain(np.array(gains.nu), gains.k_hat_max)
+        self._rate = gains.adaptation_rate
         self._shape = tuple(batch_shape) + (3,)
         self.reset()
 
@@ -401,7 +402,7 @@ class PaperAdaptation:
         self.k_hat = self._integrator.step(self.k_hat, self._forcing, dt_s, frozen)
         powers = xi_norm[..., None] ** _POWERS
         rho = (self.k_hat * powers).sum(axis=-1)
-        self._forcing = s_norm[..., None] * powers
+        self._forcing = (self._rate * s_norm)[..., None] * powers
         return rho, {"k_hat0": self.k_hat[..., 0], "k_hat1": self.k_hat[..., 1], "k_hat2": self.k_hat[..., 2],
                      "rho": rho, "s_norm": s_norm, "xi_norm": xi_norm}
 

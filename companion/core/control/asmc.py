@@ -81,6 +81,8 @@ class AsmcController(SlidingLawController):
         self.adaptation = PaperAdaptation(gains, batch_shape)
         super().__init__(nominal, gains, limits, nominal_mass_kg=nominal_mass_kg,
                          attitude_ref_filter_hz=attitude_ref_filter_hz, batch_shape=batch_shape)
+        self._phi[Chi.POS] *= asmc.phi_scale
+        self._lam[Chi.POS] *= asmc.lam_scale
 
     def _reset_adaptation(self) -> None:
         self.k_hat = np.broadcast_to(self._k_initial, self.batch_shape + (8,)).copy()
