@@ -76,6 +76,17 @@ def test_a_mission_that_is_not_utf8_or_a_directory(in_tmp, capsys):
     (["sweep", "pick-and-place", "--dask", "tcp://scheduler.example:8786", "--workers", "2"], "--workers = 2"),
     (["sweep", "pick-and-place", "--workers", "100000"], "--workers = 100000"),
     (["run", "pick-and-place", "--trial", "7", "--seed", "3"], "--seed = 3"),
+    (["run", "pick-and-place", "--gains", "nowhere.toml"], "--gains = 'nowhere.toml'"),
+    (["compare", "pick-and-place", "--gains", "tuned-lqr"], "--gains = 'tuned-lqr'"),
+    (["sweep", "pick-and-place", "--gains", ""], "--gains = ''"),
+    (["tune", "adaptive", "--budget", "0"], "--budget = 0"),
+    (["tune", "asmc", "--trials-per-eval", "0"], "--trials-per-eval = 0"),
+    (["tune", "adaptive", "--heldout-trials", "100001"], "--heldout-trials = 100001"),
+    (["tune", "adaptive", "--heldout-seed", "0"], "--heldout-seed = 0"),
+    (["tune", "adaptive", "--heldout-seed", "-1"], "--heldout-seed = -1"),
+    (["tune", "pid", "--workers", "0"], "--workers = 0"),
+    (["tune", "adaptive", "--mission", "nowhere"], "nowhere"),
+    (["tune", "adaptive", "--dask", "tcp://scheduler.example:8786", "--engine", "processes"], "--dask"),
 ])
 def test_every_flag_is_checked_on_every_backend(in_tmp, capsys, argv, field):
     line = one_error_line(capsys, main(argv), 2)
