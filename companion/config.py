@@ -253,6 +253,12 @@ class TuningDim:
     hi: float
     rows: tuple[int, ...] | None = None
 
+    def __post_init__(self) -> None:
+        if self.kind not in GAIN_KINDS:
+            raise ValueError(f"tuning dimension {self.name}: kind {self.kind!r} is not one of {', '.join(GAIN_KINDS)}")
+        if not 0.0 < self.lo < 1.0 < self.hi < INF:  # factor 1 (the base gains) lies inside, on a log scale
+            raise ValueError(f"tuning dimension {self.name}: bounds [{self.lo:g}, {self.hi:g}] must hold 1 inside (0, ∞)")
+
 
 def scaled_gains(section: Any, factors: Mapping[str, float]) -> Any:
     """A validated copy of a gains section with each of its ``search_space`` factors applied (a
@@ -295,7 +301,7 @@ class AdaptiveGains(Section):
     k_hat0: tuple[float, ...] = spec((0.1, 0.1, 0.1), lo=1e-9, hi=1e4, basis="SRC", doc="K̂0(0), K̂1(0), K̂2(0) > 0")
     nu: tuple[float, ...] = spec((2.0, 5.0, 5.0), lo=1e-6, hi=1e4, basis="SRC")
     delta: float = spec(0.1, lo=1e-9, hi=10.0, basis="SRC")
-    adaptation_rate: float = spec(1.0, lo=0.0, hi=1e4, basis="SRC", doc="γ in dK̂i/dt = γ‖s‖‖ξ‖ⁱ − νiK̂i: 1 is the "
+    adaptation_rate: float = spec(1.0, lo=0.0, hi=1e4, basis="DER", doc="γ in dK̂i/dt = γ‖s‖‖ξ‖ⁱ − νiK̂i: 1 is the "
                                   "printed law; the tuner's adaptive-rate dimension (ν is its leakage)")
     weight_feedforward: bool = spec(True, basis="ASM", doc="departure 1: m̂·g along world z")
     attitude_from_force: bool = spec(True, basis="ASM", doc="departure 2: u1, φd, θd from the world force (off: the mission's roll/pitch, which cannot translate)")

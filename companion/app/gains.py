@@ -22,7 +22,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
-from companion.config import VehicleConfig, read_toml, refuse_unknown_keys, with_changes
+from companion.config import VehicleConfig, build_section, read_toml, refuse_unknown_keys, with_changes
 from companion.errors import ConfigError, field_error
 
 PAPER = "paper"
@@ -47,12 +47,12 @@ class GainSet:
 PAPER_GAINS = GainSet(PAPER, None, {})
 
 
-def shipped_dir() -> Path:
+def tuned_gains_dir() -> Path:
     return Path(str(resources.files("companion") / "vehicles" / "gains"))
 
 
 def shipped_names() -> list[str]:
-    return sorted(p.stem for p in shipped_dir().glob(f"{TUNED_PREFIX}*.toml"))
+    return sorted(p.stem for p in tuned_gains_dir().glob(f"{TUNED_PREFIX}*.toml"))
 
 
 def gains_path(flag: str, value: str) -> Path | None:
@@ -62,7 +62,7 @@ def gains_path(flag: str, value: str) -> Path | None:
     if value == PAPER:
         return None
     if value.startswith(TUNED_PREFIX) and "/" not in value and not value.endswith(".toml"):
-        path = shipped_dir() / f"{value}.toml"
+        path = tuned_gains_dir() / f"{value}.toml"
         if not path.is_file():
             raise field_error(flag, value, f"is not a shipped gain set (shipped: {', '.join(shipped_names()) or 'none'}; "
                                            "or give a gains file's path)")
@@ -90,19 +90,36 @@ def apply_gains(cfg: VehicleConfig, flag: str, value: str | None) -> tuple[Vehic
     section = getattr(cfg.control, controller)
     if not isinstance(table, Mapping):
         raise field_error(f"{where}control.{controller}", table, "must be a table")
-    refuse_unknown_keys(f"{where}control.{controller}.", table, (f.name for f in fields(section)))
-    try:
-        gains = with_changes(section, **{k: tuple(v) if isinstance(v, list) else v for k, v in table.items()})
+    try:  # the file's keys over the vehicle's, every one checked as the vehicle file's own
+        gains = build_section(type(section), {**{f.name: getattr(section, f.name) for f in fields(section)}, **table},
+                              f"control.{controller}.")
     except ConfigError as exc:
         raise ConfigError(f"{where}{exc}") from None
     provenance = data.get("provenance", {})
     if not isinstance(provenance, Mapping):
         raise field_error(f"{where}provenance", provenance, "must be a table")
+    _check_plain(f"{where}provenance", provenance)
     if provenance.get("controller", controller) != controller:
         raise field_error(f"{where}provenance.controller", provenance["controller"],
                           f"must name the controller of its control table ({controller})")
     return (with_changes(cfg, control=with_changes(cfg.control, **{controller: gains})),
             GainSet(value, controller, dict(provenance)))
+
+
+def _check_plain(path: str, value: Any) -> None:
+    """Provenance holds what JSON can: strings, booleans, integers, finite numbers, and lists and
+    tables of them (a TOML date, say, could not go into a summary)."""
+    if isinstance(value, Mapping):
+        for key, item in value.items():
+            _check_plain(f"{path}.{key}", item)
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            _check_plain(f"{path}[{i}]", item)
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            raise field_error(path, value, "must be a finite number")
+    elif not isinstance(value, (str, bool, int)):
+        raise field_error(path, value, "must be a string, a number, a boolean, or a list or table of them")
 
 
 def _toml_value(value: Any) -> str:
@@ -129,7 +146,8 @@ def gains_file_text(controller: str, section: Any, provenance: Mapping[str, Any]
     if missing:
         raise ValueError(f"provenance lacks {', '.join(missing)}")
     lines = [f"# Gains for the {controller} controller, found by `aerograsp tune` (see [provenance]).",
-             f"# Use: --gains <this file>, or --gains {TUNED_PREFIX}{controller} for the shipped set.", "",
+             f"# Fly it with --gains <this file>; a set shipped in companion/vehicles/gains/ also by its name, "
+             f"--gains {TUNED_PREFIX}{controller}.", "",
              "[provenance]"]
     lines += [f"{key} = {_toml_value(value)}" for key, value in provenance.items()]
     lines += ["", f"[control.{controller}]"]

@@ -69,8 +69,11 @@ def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = 
             raise field_error("trial", trial, f"flies on the simulator only (backend {backend!r})")
         conditions = trial_conditions(cfg, mission, trial, truth)
         seed, vehicle_truth, stem = trial, None, f"trial{trial}"
+
+        def annotate(summary: dict) -> None:
+            summary["trial"] = {**conditions.summary(cfg), **_trial_verdict(summary, mission)}
     else:
-        conditions, stem = None, f"seed{seed}"
+        conditions, stem, annotate = None, f"seed{seed}", None
         vehicle_truth = simulated_truth(backend, truth, cfg, seed)  # a bad truth file stops here, before any output
     out_dir = prepare_output_dir("--out", out_dir if out_dir is not None else
                                  RUNS_DIR / f"{mission.id.replace(':', '-')}-{controller}-{stem}")
@@ -83,10 +86,7 @@ def fly(cfg: VehicleConfig, mission, *, backend: str = "sim", controller: str = 
             stack.enter_context(open_backend(backend, cfg, mission, seed=seed, realtime=realtime, site=site,
                                              truth=vehicle_truth))
         summary = asyncio.run(_fly_with_signals(be, cfg, mission, controller=controller, seed=seed, run_dir=out_dir,
-                                                progress=progress, live=view, gains=gains))
-    if conditions is not None:
-        summary["trial"] = {**conditions.summary(cfg), **_trial_verdict(summary, mission)}
-        (out_dir / "summary.json").write_text(dumps_json_safe(summary, indent=2))
+                                                progress=progress, live=view, gains=gains, annotate=annotate))
     return summary
 
 
@@ -126,13 +126,15 @@ async def fly_session(be: Backend, cfg: VehicleConfig, mission, *, controller: s
                       progress: Callable[[dict], None] | None = None,
                       started: Callable[[FlightSession], None] | None = None,
                       ended: Callable[[], None] | None = None, live: LiveView | None = None,
-                      gains: GainSet = PAPER_GAINS) -> dict:
+                      gains: GainSet = PAPER_GAINS, annotate: Callable[[dict], None] | None = None) -> dict:
     """Fly one :class:`FlightSession` on an open backend (``mission`` None: a takeover) and write
     its run directory — ``flight.mcap``, ``summary.json`` and the figures — as ``run``,
     ``compare`` and the daemon all do; returns the summary. ``started`` is handed the session
     before it runs (to land it on a signal or a request), ``ended`` is called once it has ended,
     before the figures are drawn. A figure that cannot be drawn is noted in the summary
-    (``figures_error``); the flight and its log stand. With ``live``, its viewers see the flight."""
+    (``figures_error``); the flight and its log stand. With ``live``, its viewers see the flight.
+    ``gains`` is the gain set flown, for the summary; ``annotate`` adds to the summary before it
+    is written (a sweep trial's verdict)."""
     log_path = run_dir / RUN_LOG_NAME
     takeover = mission is None
     mission_id = "takeover" if takeover else mission.id
@@ -162,6 +164,8 @@ async def fly_session(be: Backend, cfg: VehicleConfig, mission, *, controller: s
                         wall_time_s=time.monotonic() - wall0, log_path=log_path, truth=truth_summary)
     summary["takeover"] = takeover
     summary["gains"] = gains.as_dict()
+    if annotate is not None:
+        annotate(summary)
     if log.failure is not None:  # the flight flew; its log stopped short
         summary["log_error"] = log.failure
     if log.dropped:
@@ -264,18 +268,27 @@ def parse_controllers(flag: str, text: str) -> tuple[str, ...]:
     return names
 
 
-def vehicle_with_gains(args, controllers: tuple[str, ...]) -> tuple[VehicleConfig, GainSet]:
-    """The vehicle of ``--vehicle`` with the gain set of ``--gains``, which must be for one of the
-    ``controllers`` that will fly."""
-    cfg, gains = apply_gains(load_vehicle(args.vehicle), "--gains", args.gains)
+def vehicles_with_gains(args, controllers: tuple[str, ...]) -> tuple[VehicleConfig, dict[str, VehicleConfig], GainSet]:
+    """The vehicle of ``--vehicle``, each controller's vehicle, and the gain set of ``--gains``:
+    it replaces the gains of its own controller only, which must be one of ``controllers`` (the
+    ASMC shares the paper law's Φ and Λ by its tuning rule: the vehicle file's, whatever gain set
+    the paper's law flies)."""
+    base = load_vehicle(args.vehicle)
+    tuned, gains = apply_gains(base, "--gains", args.gains)
     if gains.controller is not None and gains.controller not in controllers:
         raise field_error("--gains", args.gains, f"holds the {gains.controller} controller's gains, and only "
                                                  f"{', '.join(controllers)} fly here")
-    return cfg, gains
+    return base, {c: tuned if c == gains.controller else base for c in controllers}, gains
+
+
+def gains_of(gains: GainSet, controller: str) -> GainSet:
+    """What a controller flies with: the gain set when it is that controller's, else the paper's."""
+    return gains if gains.controller == controller else PAPER_GAINS
 
 
 def run_command(args) -> dict:
-    cfg, gains = vehicle_with_gains(args, (args.controller,))
+    _, vehicles, gains = vehicles_with_gains(args, (args.controller,))
+    cfg = vehicles[args.controller]
     from missions import load_mission
 
     mission = load_mission(args.mission, vehicle=cfg)
@@ -290,7 +303,7 @@ def run_command(args) -> dict:
         realtime = True
     summary = fly(cfg, mission, backend=backend, controller=args.controller, seed=args.seed, out_dir=args.out,
                   realtime=realtime, progress=None if args.quiet else _progress_printer(), site=args.site_config,
-                  truth=args.truth or "randomized", live=live, trial=args.trial, gains=gains)
+                  truth=args.truth or "randomized", live=live, trial=args.trial, gains=gains_of(gains, args.controller))
     _print_summary(summary)
     return summary
 
@@ -302,10 +315,11 @@ def sweep_command(args) -> dict:
     from missions import load_mission
 
     controllers = parse_controllers("--controllers", args.controllers)
-    cfg, gains = vehicle_with_gains(args, controllers)
+    cfg, vehicles, gains = vehicles_with_gains(args, controllers)
     mission = load_mission(args.mission, vehicle=cfg)
     plan = sweep.SweepPlan(cfg=cfg, mission=mission, controllers=controllers, trials=args.trials, seed=args.seed,
-                           truth=args.truth or "randomized")
+                           truth=args.truth or "randomized",
+                           controller_vehicles=tuple((c, v) for c, v in vehicles.items() if v is not cfg))
     engine_name, address = _engine_choice(args)
     out = prepare_output_dir("--out", args.out if args.out is not None else
                              RUNS_DIR / f"sweep-{mission.id.replace(':', '-')}-seed{args.seed}")
@@ -350,7 +364,8 @@ def tune_command(args) -> dict:
     from companion.app import sweep, tune
     from missions import load_mission
 
-    cfg, base_gains = vehicle_with_gains(args, (args.controller,))
+    _, vehicles, base_gains = vehicles_with_gains(args, (args.controller,))
+    cfg = vehicles[args.controller]
     mission = load_mission(args.mission, vehicle=cfg)
     heldout_seed = args.heldout_seed if args.heldout_seed is not None else tune.default_heldout_seed(args.seed)
     setup = tune.TuneSetup(controller=args.controller, cfg=cfg, base_gains=base_gains, mission=mission,
@@ -363,13 +378,13 @@ def tune_command(args) -> dict:
     storage = args.storage or f"sqlite:///{(out / tune.STUDY_FILE).resolve()}"
     bar = tune.TuneProgressBar(args.controller) if not args.quiet else None
     try:
-        with sweep.engine_for(engine_name, args.workers, address) as engine:
-            result = tune.tune(setup, tune.sweep_evaluator(setup, engine), storage, bar,
-                               local_storage=args.storage is None)
+        with tune.study_lock(out), sweep.engine_for(engine_name, args.workers, address) as engine:
+            result = tune.tune(setup, tune.sweep_evaluator(setup, engine), storage, bar, shared=args.storage is not None)
     finally:
         if bar is not None:
             bar.close()
-    result["engine"], result["workers"], result["storage"] = engine_name, engine.workers, storage
+    result["engine"], result["workers"] = engine_name, engine.workers
+    result["storage"] = tune.public_storage(storage)
     gains_file = tune.write_tuned_gains(result, setup, out / f"{TUNED_PREFIX}{args.controller}.toml")
     result["gains_file"] = str(gains_file)
     table = tune.tune_table(result)
@@ -384,16 +399,16 @@ def compare_command(args) -> dict:
     from missions import load_mission
 
     controllers = parse_controllers("--controllers", args.controllers)
-    cfg, gains = vehicle_with_gains(args, controllers)
+    cfg, vehicles, gains = vehicles_with_gains(args, controllers)
     mission = load_mission(args.mission, vehicle=cfg)
     base = args.out or RUNS_DIR / f"compare-{mission.id.replace(':', '-')}-seed{args.seed}"
     grasp_expected = mission.expects_grasp
     flights = {}
     for controller in controllers:
         with MissionProgressBar(mission, controller) as bar:
-            flights[controller] = fly(cfg, mission, backend="sim", controller=controller, seed=args.seed,
+            flights[controller] = fly(vehicles[controller], mission, backend="sim", controller=controller, seed=args.seed,
                                       out_dir=base / controller, progress=bar, truth=args.truth or "randomized",
-                                      say=bar.write, gains=gains)
+                                      say=bar.write, gains=gains_of(gains, controller))
             held = ((" · object held" if flights[controller]["grasp"]["held"] else " · object NOT held")
                     if grasp_expected else "")
             bar.finish(f"{flights[controller]['outcome']}{held}")

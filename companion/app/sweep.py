@@ -129,10 +129,15 @@ class SweepPlan:
     trials: int
     seed: int
     truth: str = "randomized"
+    # a controller flown with a gain set of its own (``--gains``): its vehicle; the others fly ``cfg``
+    controller_vehicles: tuple[tuple[str, VehicleConfig], ...] = ()
 
     def __post_init__(self) -> None:
         if not 1 <= self.trials <= MAX_TRIALS:
             raise field_error("--trials", self.trials, f"must be an integer within [1, {MAX_TRIALS}]")
+
+    def vehicle_for(self, controller: str) -> VehicleConfig:
+        return dict(self.controller_vehicles).get(controller, self.cfg)
 
 
 def trial_record(*, controller: str, index: int, seed: int, outcome: str, outcome_kind: str | None,
@@ -156,7 +161,7 @@ def fly_trial(plan: SweepPlan, controller: str, index: int) -> dict:
     """Trial ``index`` of ``plan`` for ``controller``, flown to the end in lockstep."""
     from companion.app.wiring import trial_backend, trial_conditions
 
-    cfg, mission = plan.cfg, plan.mission
+    cfg, mission = plan.vehicle_for(controller), plan.mission
     seed = trial_seed(plan.seed, index)
     conditions = trial_conditions(cfg, mission, seed, plan.truth)
     truth = conditions.summary(cfg)

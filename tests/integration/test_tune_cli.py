@@ -36,9 +36,9 @@ def test_each_controller_runs_the_same_search_to_completion(tuned, controller):
     assert result["train_seeds"] != result["heldout_seeds"] and result["heldout_seed"] == 4
     assert [d["kind"] for d in result["space"]] == ["proportional", "derivative", "adaptive_rate", "leakage",
                                                     "boundary_layer"]
-    for judged in (result["train"], result["heldout"], result["shipped"]["train"], result["shipped"]["heldout"]):
+    for judged in (result["train"], result["heldout"], result["base"]["train"], result["base"]["heldout"]):
         assert judged["trials"] == 1 and 0.0 <= judged["success_rate"] <= 1.0
-    assert set(result["heldout"]["rms_median"]) == {"x_m", "y_m", "z_m", "yaw_deg", "alpha1_deg", "alpha2_deg"}
+    assert set(result["heldout"]["rms_median"]) == {"x_m", "y_m", "z_m"}  # what the law closes here
     for name in ("study.sqlite3", "tune.json", "tune_table.txt", f"tuned-{controller}.toml"):
         assert (directory / name).stat().st_size > 0
 

@@ -98,7 +98,7 @@ def test_the_adaptation_rate_multiplies_the_growth_of_k_hat_and_one_is_the_print
 
 def test_one_more_success_outweighs_any_tracking_and_penalty():
     columns = tune.closed_columns(CFG)
-    assert "roll_deg" not in columns and "x_m" in columns  # attitude mode: the autopilot closes roll, pitch
+    assert columns == ("x_m", "y_m", "z_m")  # attitude mode, joints in position mode: PX4 and the servos close the rest
     sloppy = [record(k, True, rms=0.5, saturated=1.0, kind="completed") for k in range(7)] + [record(7, False)]
     crisp = [record(k, True, rms=0.001) for k in range(6)] + [record(6, False), record(7, False, kind="failsafe_land")]
     assert tune.objective(sloppy, columns) > tune.objective(crisp, columns)
@@ -108,7 +108,10 @@ def test_one_more_success_outweighs_any_tracking_and_penalty():
     assert tune.objective(better, columns) > tune.objective(worse, columns)
     assert tune.objective(better, columns) > tune.objective(saturating, columns)
     nothing = [record(k, False) for k in range(8)]
-    assert tune.objective(nothing, columns) == pytest.approx(-1 / 9)
+    one = [record(0, True, rms=0.5, saturated=1.0)] + [record(k, False) for k in range(1, 8)]
+    assert -1 / 9 < tune.objective(nothing, columns) < 0 < tune.objective(one, columns)
+    crashing = [record(k, False, kind="failsafe_land") for k in range(8)]
+    assert tune.objective(crashing, columns) < tune.objective(nothing, columns)  # the penalties still count
 
 
 def setup(budget: int = 3, **changes) -> tune.TuneSetup:
@@ -139,14 +142,15 @@ def test_the_search_never_flies_a_held_out_trial_and_judges_the_result_on_them(t
     heldout = set(result["heldout_seeds"])
     assert all(seed == 5 and set(seeds) == set(result["train_seeds"]) for seed, seeds in search)
     assert not any(heldout & set(seeds) for _, seeds in search)
-    assert [(seed, set(seeds)) for seed, seeds in judging] == [(6, heldout)] * 2  # shipped, then tuned
+    base_won = result["best_params"] == {dim.name: 1.0 for dim in s.space}
+    assert [(seed, set(seeds)) for seed, seeds in judging] == [(6, heldout)] * (1 if base_won else 2)  # base, tuned
     assert len(heldout) == 6 and not heldout & set(result["train_seeds"])
     for key in ("controller", "budget", "train_seeds", "heldout_seeds", "best_params", "train", "heldout"):
         assert key in result
-    for judged in (result["train"], result["heldout"], result["shipped"]["heldout"]):
+    for judged in (result["train"], result["heldout"], result["base"]["heldout"]):
         assert {"success_rate", "wilson95", "rms_median"} <= judged.keys()
-    assert result["history"][0]["params"] == {dim.name: 1.0 for dim in s.space}  # it starts at the shipped gains
-    assert result["shipped"]["train"]["success_rate"] == 0.5
+    assert result["history"][0]["params"] == {dim.name: 1.0 for dim in s.space}  # it starts at the base gains
+    assert result["base"]["train"]["success_rate"] == 0.5
     assert result["best_objective"] == max(h["objective"] for h in result["history"])
 
 
@@ -156,8 +160,10 @@ def test_an_interrupted_study_resumes_and_a_different_search_is_refused(tmp_path
     tune.tune(setup(budget=2), first, storage)
     again = SyntheticFlights()
     result = tune.tune(setup(budget=3), again, storage)
-    assert len(again.calls) == 1 + 2 and result["evaluations"] == 3  # one more evaluation, then the held-out pair
+    assert len(again.calls) in (2, 3) and result["evaluations"] == 3  # one more evaluation, then the held-out ones
     assert [h["evaluation"] for h in result["history"]] == [0, 1, 2]
+    points = [tuple(h["params"].values()) for h in result["history"]]
+    assert len(set(points)) == 3  # the resumed sampler goes on to a new point, not the first one again
     with pytest.raises(ConfigError, match="differs in trials_per_eval"):
         tune.tune(setup(budget=3, trials_per_eval=5), SyntheticFlights(), storage)
 
@@ -190,6 +196,9 @@ def test_a_tuned_gains_file_round_trips_with_its_provenance(tmp_path):
     ("[provenance]\ncontroller = \"asmc\"\n[control.adaptive]\ndelta = 0.2\n", "provenance.controller"),
     ("[gains]\n", "unknown key"),
     ("[control.adaptive\n", "not valid TOML"),
+    ("[provenance]\ndate = 2026-12-18\n[control.adaptive]\ndelta = 0.2\n", "provenance.date"),
+    ("[provenance]\nobjective = nan\n[control.adaptive]\ndelta = 0.2\n", "provenance.objective"),
+    ("[control.adaptive]\nphi = [1.0, 1.0]\n", "control.adaptive.phi"),
 ])
 def test_a_bad_gains_file_is_refused_naming_what_is_wrong(tmp_path, text, message):
     path = tmp_path / "gains.toml"
@@ -203,3 +212,53 @@ def test_a_bad_gains_file_is_refused_naming_what_is_wrong(tmp_path, text, messag
 def test_a_gain_set_that_does_not_exist_is_refused(value, message):
     with pytest.raises(ConfigError, match=message):
         gainsets.apply_gains(CFG, "--gains", value)
+
+
+def test_an_evaluation_of_the_base_gains_cut_short_is_queued_again(tmp_path):
+    storage = f"sqlite:///{tmp_path / 'study.sqlite3'}"
+    study = tune.open_study(setup(budget=2), storage, shared=False)
+    from optuna.distributions import FloatDistribution
+
+    cut = study.ask({dim.name: FloatDistribution(dim.lo, dim.hi, log=True) for dim in setup().space})
+    assert cut.user_attrs.get("base_gains")  # the process died flying it
+    result = tune.tune(setup(budget=2), SyntheticFlights(), storage)
+    assert result["history"][0]["params"] == {dim.name: 1.0 for dim in setup().space}
+    assert result["base"]["train"]["success_rate"] == 0.5
+
+
+def test_a_second_search_in_the_same_directory_is_refused(tmp_path):
+    with tune.study_lock(tmp_path):
+        with pytest.raises(ConfigError, match="another aerograsp tune"):
+            with tune.study_lock(tmp_path):
+                pass
+    with tune.study_lock(tmp_path):  # released with the first
+        pass
+
+
+def test_a_base_gain_set_must_leave_room_for_the_search_and_keep_its_training_trials_out(tmp_path):
+    from companion.config import with_changes
+
+    wide = with_changes(CFG, control=with_changes(CFG.control, adaptive=with_changes(CFG.control.adaptive, delta=2.0)))
+    with pytest.raises(ConfigError, match="boundary_layer × 10"):
+        setup(cfg=wide)
+    earlier = gainsets.GainSet("tuned-adaptive", "adaptive", {"train_seeds": [trial_seed(6, 2)]})
+    with pytest.raises(ConfigError, match="share the trial seed"):
+        setup(base_gains=earlier)
+
+
+def test_a_stored_password_is_not_written_out():
+    assert "hunter2" not in tune.public_storage("postgresql://lab:hunter2@db.example/optuna")
+    assert tune.public_storage("sqlite:///study.sqlite3") == "sqlite:///study.sqlite3"
+
+
+def test_a_gain_set_replaces_only_its_own_controllers_gains(tmp_path):
+    from argparse import Namespace
+
+    from companion.app.runner import gains_of, vehicles_with_gains
+
+    path = tmp_path / "tuned-adaptive.toml"
+    path.write_text("[control.adaptive]\nphi = [2.0, 2.0, 2.4, 1.1, 1.1, 1.0, 1.2, 1.2]\n")
+    base, vehicles, gain_set = vehicles_with_gains(Namespace(vehicle=None, gains=str(path)), ("adaptive", "asmc"))
+    assert vehicles["adaptive"].control.adaptive.phi[0] == 2.0
+    assert vehicles["asmc"] is base  # the ASMC shares the vehicle file's Φ, Λ, not the tuned law's
+    assert gains_of(gain_set, "asmc") is gainsets.PAPER_GAINS and gains_of(gain_set, "adaptive") is gain_set
