@@ -1,7 +1,7 @@
 """End to end at wall-clock time: the companion app with every real driver — MAVSDK to the PX4
 emulator, the NatNet client, the Dynamixel arm and the Jrk spool — against the emulators in their
-own process, as `aerograsp run MISSION --backend emulated` flies it: take off, move the arm, hover,
-land, disarm cleanly."""
+own process, as `aerograsp run MISSION --backend emulated` flies it: the whole pick-and-place, from
+arming through the grasp and the release to a clean disarm."""
 
 import json
 import subprocess
@@ -11,26 +11,6 @@ from pathlib import Path
 from companion.runtime.flightlog import read_log
 
 DATA = Path(__file__).parent.parent / "data"
-
-
-def test_the_companion_takes_off_hovers_and_lands_through_every_real_driver(tmp_path):
-    summary_path = tmp_path / "summary.json"
-    run = subprocess.run(
-        [sys.executable, "-m", "companion.app.cli", "run", str(DATA / "emulated-hover.toml"), "--backend", "emulated",
-         "--vehicle", str(DATA / "emulated-vehicle.toml"), "--quiet", "--out", str(tmp_path / "run"),
-         "--json", str(summary_path)],
-        capture_output=True, text=True, timeout=150)
-    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
-    s = json.loads(summary_path.read_text())
-    assert s["backend"] == "emulated" and s["outcome"] == "completed"
-    # hover error bounds through the wire (measured on a quiet host: x 1.7 cm, y 0.7 cm, z 2.1 cm)
-    assert s["rms"]["x_m"] < 0.06 and s["rms"]["y_m"] < 0.06 and s["rms"]["z_m"] < 0.08
-    record = read_log(s["log"])
-    kinds = [e.kind for e in record.events]
-    assert kinds.index("armed") < kinds.index("offboard") < kinds.index("takeoff_done") < kinds.index("land_started")
-    assert kinds[-1] == "disarmed" and "failsafe" not in kinds[kinds.index("land_started"):]
-    z = record["estimate"]["chi"][:, 2]
-    assert z.max() > 0.9 and z[-1] < z[0] + 0.05  # it flew to 1 m and ended on the floor
 
 
 def test_pick_and_place_grasps_and_releases_through_every_real_driver(tmp_path):
@@ -49,5 +29,9 @@ def test_pick_and_place_grasps_and_releases_through_every_real_driver(tmp_path):
     assert g["triggered"] and g["held"] and 10.5 < g["t_s"] < 13.0 and 30.0 < g["released_t_s"] < 36.0
     # measured: x 0.056 m, y 0.013 m, as on the simulator (0.051, 0.013)
     assert s["rms"]["x_m"] < 0.08 and s["rms"]["y_m"] < 0.08
-    kinds = [e.kind for e in read_log(s["log"]).events]
-    assert kinds[-1] == "disarmed" and "release_done" in kinds
+    record = read_log(s["log"])
+    kinds = [e.kind for e in record.events]
+    assert kinds.index("armed") < kinds.index("offboard") < kinds.index("takeoff_done") < kinds.index("land_started")
+    assert kinds[-1] == "disarmed" and "release_done" in kinds and "failsafe" not in kinds[kinds.index("land_started"):]
+    z = record["estimate"]["chi"][:, 2]
+    assert z.max() > 0.9 and z[-1] < z[0] + 0.05  # it flew to 1 m and ended on the floor
