@@ -31,6 +31,7 @@ import hashlib
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from datetime import date
 from pathlib import Path
@@ -227,8 +228,10 @@ def open_study(setup: TuneSetup, storage: str, shared: bool):
                           f"{', '.join(changed)}); give a new --out, or the arguments it was made with")
     entropy = [setup.seed, len(study.trials)] + ([os.getpid(), time.time_ns()] if shared else [])
     sampler_seed = int(np.random.SeedSequence(entropy).generate_state(1, np.uint32)[0])
-    study.sampler = optuna.samplers.TPESampler(seed=sampler_seed, constant_liar=shared,
-                                               n_startup_trials=min(10, max(1, setup.budget // 2)))
+    with warnings.catch_warnings():  # constant_liar is marked experimental; it has been in Optuna since 2.8
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        study.sampler = optuna.samplers.TPESampler(seed=sampler_seed, constant_liar=shared,
+                                                   n_startup_trials=min(10, max(1, setup.budget // 2)))
     if not shared:  # nobody else works on a study in the run directory: what was running was cut short
         for stale in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
             study.tell(stale.number, state=TrialState.FAIL)

@@ -262,3 +262,15 @@ def test_a_gain_set_replaces_only_its_own_controllers_gains(tmp_path):
     assert vehicles["adaptive"].control.adaptive.phi[0] == 2.0
     assert vehicles["asmc"] is base  # the ASMC shares the vehicle file's Φ, Λ, not the tuned law's
     assert gains_of(gain_set, "asmc") is gainsets.PAPER_GAINS and gains_of(gain_set, "adaptive") is gain_set
+
+
+def test_a_shared_study_leaves_another_machines_evaluation_running_and_adds_its_own(tmp_path):
+    from optuna.distributions import FloatDistribution
+    from optuna.trial import TrialState
+
+    storage = f"sqlite:///{tmp_path / 'shared.sqlite3'}"
+    elsewhere = tune.open_study(setup(budget=3), storage, shared=True)
+    in_flight = elsewhere.ask({dim.name: FloatDistribution(dim.lo, dim.hi, log=True) for dim in setup().space})
+    result = tune.tune(setup(budget=3), SyntheticFlights(), storage, shared=True)
+    assert elsewhere.trials[in_flight.number].state is TrialState.RUNNING  # not taken for an interrupted one
+    assert result["evaluations"] == 3 and in_flight.number not in [h["evaluation"] for h in result["history"]]
