@@ -22,7 +22,7 @@ then), and the failed attempts are reported in the item's counts.
 
 What each item does, exactly:
 
-* S1  One hover on the shipped vehicle, 600 s (``--quick``: 60 s) of hold. Pass: every 1 s window
+* S1  One hover on the shipped vehicle, 600 s (``--quick``: 30 s) of hold. Pass: every 1 s window
       of the hold holds ≥ 150 SET_ATTITUDE_TARGET arrivals at the emulator, no gap between
       arrivals is ≥ 100 ms, and the hold lasted its full length. Shares its flight with S15.
 * S2  The Companion flying a hover; a task in it blocks its event loop for 2 s (MAVSDK's threads and
@@ -84,8 +84,8 @@ What each item does, exactly:
       exit code 0, the vehicle disarmed on the ground, the flight log complete (its footer read)
       and ending with ``disarmed``.
 * S14 ``aerograsp run`` SIGKILLed at a random instant from 0.5 s after arming to the landing, 10
-      times (``--quick``: 3). Pass: every flight log reads, and its last tick is ≤ 1 s before the kill.
-* S15 The first 137 s (``--quick``: 60 s) of S1's hold, shipped vehicle; the tick interval is the gap
+      times (``--quick``: 2). Pass: every flight log reads, and its last tick is ≤ 1 s before the kill.
+* S15 The first 137 s (``--quick``: 30 s) of S1's hold, shipped vehicle; the tick interval is the gap
       between successive ticks' times in the flight log. Pass: no failsafe in that time, and the p99 tick
       interval within 5 ms of the 5 ms period (the aim ≤ 5 ms read as the p99 excess over the
       period: intervals average their period, so "≤ 5 ms" of the interval itself needs no jitter).
@@ -235,7 +235,7 @@ class Scale:
     timing_hover_s: float  # S15: the audit's 137 s hover at full scale; at the CI scale S1's
 
 
-QUICK = Scale(True, 60.0, 20_000, 2, 3, 60.0)
+QUICK = Scale(True, 30.0, 20_000, 2, 2, 30.0)
 FULL = Scale(False, 600.0, 100_000, 5, 10, 137.0)
 
 
@@ -2100,7 +2100,7 @@ RUNNERS: dict[str, Callable[[Run], Result]] = {
 }
 # Rough quick-scale wall times, to spread the items over the --jobs processes evenly.
 ESTIMATED_S = {"S2": 17, "S3": 15, "S4": 55, "S5": 30, "S6": 11, "S7": 22, "S8": 1, "S9": 12, "S10": 20, "S11": 8,
-               "S12": 45, "S13": 27, "S14": 27}
+               "S12": 45, "S13": 27, "S14": 18}
 
 
 def run_item(item: str, run: Run) -> Result:

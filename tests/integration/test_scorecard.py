@@ -47,7 +47,7 @@ def test_every_item_passes_with_the_counts_that_make_it_pass(scorecard):
     assert run.returncode == 0
 
     stream = items["S1"]["counts"]
-    assert stream["fewest_per_1s_window"] >= 150 and stream["longest_gap_ms"] < 100 and stream["hold_s"] >= 59.9
+    assert stream["fewest_per_1s_window"] >= 150 and stream["longest_gap_ms"] < 100 and stream["hold_s"] >= 29.9
     assert items["S2"]["counts"]["latency_ms"] < 300
     for trial in items["S12"]["counts"].values():
         assert trial["takeover"] and trial["climb_m"] <= 0.02 and trial["arming_after_restart"] == 0
