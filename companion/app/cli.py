@@ -56,6 +56,14 @@ def _add_endpoint_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jrk", help="Jrk G2 serial device")
 
 
+def _add_engine_options(p: argparse.ArgumentParser) -> None:
+    """Where ``sweep``'s trials fly (``tune``'s evaluations are sweeps)."""
+    p.add_argument("--engine", choices=SWEEP_ENGINES,
+                   help="processes (default: local worker processes) or dask (a local cluster on loopback, or --dask)")
+    p.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://scheduler.example:8786")
+    p.add_argument("--workers", type=int, help="local worker processes (default: this computer's cores)")
+
+
 def load_site_from_args(args: argparse.Namespace):
     """The site of the endpoint options: the site file, then each endpoint flag given."""
     from companion.config import ENDPOINT_FLAGS, load_site
@@ -93,10 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("mission")
     swp.add_argument("--trials", type=int, default=100, help="trials per controller (default 100)")
     swp.add_argument("--controllers", default="adaptive,asmc,pid", help="comma-separated (default adaptive,asmc,pid)")
-    swp.add_argument("--engine", choices=SWEEP_ENGINES,
-                     help="processes (default: local worker processes) or dask (a local cluster on loopback, or --dask)")
-    swp.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://scheduler.example:8786")
-    swp.add_argument("--workers", type=int, help="local worker processes (default: this computer's cores)")
+    _add_engine_options(swp)
     swp.add_argument("--json", type=Path, help=JSON_HELP)
     swp.add_argument("--quiet", action="store_true", help="no progress bars")
     swp.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
@@ -119,9 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     tun.add_argument("--heldout-seed", type=int, help="the held-out trials' sweep seed (default: --seed + 1)")
     tun.add_argument("--truth", choices=TRUTH_KINDS, help="each trial's vehicle: randomized (the default) or nominal")
     tun.add_argument("--gains", help="the gains the search's factors scale (default paper)")
-    tun.add_argument("--engine", choices=SWEEP_ENGINES, help="as sweep's: processes (default) or dask")
-    tun.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://scheduler.example:8786")
-    tun.add_argument("--workers", type=int, help="local worker processes (default: this computer's cores)")
+    _add_engine_options(tun)
     tun.add_argument("--storage", metavar="URL", help="the study's database (default: sqlite in --out, so that an "
                                                       "interrupted search resumes; an RDB URL shares one study "
                                                       "between machines)")
