@@ -171,6 +171,12 @@ def rotation_vector(q_wxyz: np.ndarray) -> np.ndarray:
 def euler_zyx_to_rotmat(rpy_rad: np.ndarray) -> np.ndarray:
     """R_BW of the paper's eq. (2) from (φ, θ, ψ): body-to-world."""
     rpy = np.asarray(rpy_rad, dtype=float)
+    if rpy.ndim == 1:
+        f, t, p = rpy.tolist()
+        cf, sf, ct, st, cp, sp = math.cos(f), math.sin(f), math.cos(t), math.sin(t), math.cos(p), math.sin(p)
+        return np.array([[cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
+                         [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
+                         [-st, ct * sf, ct * cf]])
     cf, sf = np.cos(rpy[..., 0]), np.sin(rpy[..., 0])
     ct, st = np.cos(rpy[..., 1]), np.sin(rpy[..., 1])
     cp, sp = np.cos(rpy[..., 2]), np.sin(rpy[..., 2])
@@ -290,17 +296,19 @@ def wrap_angle(angle_rad: np.ndarray) -> np.ndarray:
 
 # --- ENU/NED, FLU/FRD ----------------------------------------------------------------------------
 
+_Z_FLIP = np.array([1.0, 1.0, -1.0])
+_YZ_FLIP = np.array([1.0, -1.0, -1.0])
+
+
 def enu_to_ned(v_enu: np.ndarray) -> np.ndarray:
-    v = np.asarray(v_enu, dtype=float)
-    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+    return np.asarray(v_enu, dtype=float)[..., [1, 0, 2]] * _Z_FLIP
 
 
 ned_to_enu = enu_to_ned  # the swap is an involution
 
 
 def flu_to_frd(v_flu: np.ndarray) -> np.ndarray:
-    v = np.asarray(v_flu, dtype=float)
-    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
+    return np.asarray(v_flu, dtype=float) * _YZ_FLIP
 
 
 frd_to_flu = flu_to_frd

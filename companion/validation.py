@@ -44,7 +44,7 @@ def finite_vector(name: str, value: object, length: int, lo: float = -math.inf, 
 def require_finite_array(name: str, value: np.ndarray) -> np.ndarray:
     """For device input in the hot path: raise InputRejected on any NaN/inf element."""
     arr = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise InputRejected(f"{name} = {arr.tolist()!r}: must be finite (NaN and inf are rejected)")
     return arr
 

@@ -158,6 +158,8 @@ def cylinder_inertia_link2_kgm2(obj: SceneObject) -> tuple[float, float, float]:
 def _finite(name: str, value, shape: tuple[int, ...], width: int):
     """Validated command columns: ``width`` floats (one trial) or arrays of the batch shape."""
     arr = require_finite_array(name, value)
+    if not shape and arr.shape == (width,):  # one trial's command, already one row
+        return arr.tolist()
     try:
         arr = np.broadcast_to(arr, shape + (width,))
     except ValueError:
@@ -675,7 +677,7 @@ class Plant:
             dd = self._dd
             acc = self._ops.sqrt(dd[Chi.X] ** 2 + dd[Chi.Y] ** 2 + (dd[Chi.Z] + self._params.g_m_s2) ** 2)
             load = self._held_mass_kg * acc  # ASM: the tip accelerates with the base
-            busy = busy or bool(np.any(load > self.cfg.gripper.hold_force_n))
+            busy = busy or self._ops.any(load > self.cfg.gripper.hold_force_n)
         if not (near or busy or driven):
             self._gripper_pending_dt_s += dt
             self.contact = None
