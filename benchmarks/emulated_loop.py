@@ -5,14 +5,17 @@
 Flies the mission as ``aerograsp run MISSION --backend emulated`` does (the emulators, and the
 plant behind them, in their own process; MAVSDK, NatNet, Dynamixel and Jrk drivers in this one)
 and prints, per flight, the loop's ticks and overruns (a tick that ends past the next deadline),
-the share of overruns (aim ≤ 1 %), the tick's own duration (median, p99, max) and how late the
-ticks started (p99, max), so that an overrun can be told apart: a long tick, or a late wake-up.
+the share of overruns (aim ≤ 1 %), the tick's own duration (median, p99, max), how late the
+ticks started (p99, max), so that an overrun can be told apart: a long tick, or a late wake-up,
+and how far the emulated vehicle's world fell behind the wall clock (the rig's lag: on a host too
+slow for the emulators the companion is fed old states, whatever its own loop does).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import platform
 import tempfile
 from pathlib import Path
@@ -50,7 +53,8 @@ def fly_emulated(cfg, mission, seed: int, controller: str, log_path: Path):
                         scene=LogScene.of(cfg, mission))
         session = TimedSession(cfg, mission, backend.ports, controller=controller, log=log)
         result = asyncio.run(session.run())
-    return result, np.asarray(session.lateness_s), np.asarray(session.duration_s)
+        rig = backend.rig_report()
+    return result, np.asarray(session.lateness_s), np.asarray(session.duration_s), rig
 
 
 def main() -> None:
@@ -64,18 +68,19 @@ def main() -> None:
     print(f"{args.mission} on the emulated backend, {cfg.loop.rate_hz:g} Hz — {platform.machine()}, "
           f"{platform.python_implementation()} {platform.python_version()}")
     print(f"{'seed':>4} {'ticks':>6} {'overruns':>9} {'share':>7} {'tick p50/p99/max (ms)':>24} "
-          f"{'late p99/max (ms)':>18}  outcome")
+          f"{'late p99/max (ms)':>18} {'rig lag (ms)':>12}  outcome")
     worst = 0.0
     with tempfile.TemporaryDirectory() as tmp:
         for seed in range(args.repeats):
-            result, late, took = fly_emulated(cfg, mission, seed, args.controller, Path(tmp) / f"seed{seed}.mcap")
+            result, late, took, rig = fly_emulated(cfg, mission, seed, args.controller, Path(tmp) / f"seed{seed}.mcap")
             loop = result.loop
             share = loop.overruns / max(loop.ticks, 1)
             worst = max(worst, share)
             ms = 1e3
             print(f"{seed:>4} {loop.ticks:>6} {loop.overruns:>9} {share:>7.2%} "
                   f"{np.median(took) * ms:>8.2f} /{np.percentile(took, 99) * ms:>6.2f} /{took.max() * ms:>6.1f} "
-                  f"{np.percentile(late, 99) * ms:>9.2f} /{late.max() * ms:>6.1f}  {result.outcome}")
+                  f"{np.percentile(late, 99) * ms:>9.2f} /{late.max() * ms:>6.1f} "
+                  f"{(rig['max_lag_s'] * ms if rig else math.nan):>12.0f}  {result.outcome}")
     print(f"worst share of overruns: {worst:.2%} (aim ≤ 1 %)")
 
 

@@ -26,6 +26,7 @@ import contextlib
 import dataclasses
 import gc
 import json
+import math
 import os
 import signal
 import sys
@@ -55,7 +56,8 @@ GIL_SWITCH_INTERVAL_S = 0.0005  # ASM: CPython's default is 5 ms
 # stale" holds and a 283 ms setpoint gap at the vehicle, while the companion's ticks never spaced
 # more than 12.5 ms); freezing what has survived this long keeps each collection to what is new.
 GC_FREEZE_PERIOD_S = 5.0  # ASM
-NATNET_DATA_PORT = 1511  # SRC: Motive's default data port (announced; frames go unicast)
+NATNET_DATA_PORT = 1511
+STATUS_PERIOD_S = 0.5  # ASM: how stale the rig's status may be when a flight ends  # SRC: Motive's default data port (announced; frames go unicast)
 
 
 class _LockedWorld:
@@ -192,19 +194,30 @@ def parse_spec(text: str) -> tuple[VehicleConfig, Scene, int, TruthVehicle | Non
     return cfg, scene, int(data["seed"]), truth
 
 
-def write_endpoints(path: Path, endpoints: dict[str, Any]) -> None:
-    """Write the endpoints JSON so that it appears complete or not at all."""
+def write_json_atomically(path: Path, data: dict[str, Any]) -> None:
+    """Write a JSON file so that a reader sees it complete or not at all."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
     with os.fdopen(fd, "w", encoding="utf-8") as f:
-        json.dump(endpoints, f, indent=2)
+        json.dump(data, f, indent=2)
     os.replace(tmp, path)
+
+
+def rig_status(vehicle: "EmulatedVehicle") -> dict[str, Any]:
+    """How well the emulated vehicle kept the wall clock: the furthest its world fell behind, and
+    when. A world behind the wall clock hands the companion old states, late (the companion's
+    clock, its timeouts among them, runs on), so timing figures of such a run are the rig's."""
+    px4 = vehicle.px4
+    at = px4.max_lag_world_t_s
+    return {"world_t_s": px4.world.t_s, "max_lag_s": px4.max_lag_s, "max_lag_world_t_s": None if math.isnan(at) else at}
 
 
 async def serve(cfg: VehicleConfig, scene: Scene, seed: int, endpoints_path: Path | None,
                 stop: asyncio.Event | None = None, announce=print,
-                px4_params: dict[str, float] | None = None, truth: TruthVehicle | None = None) -> dict[str, Any]:
-    """Run the emulated vehicle until ``stop`` is set (by default: SIGTERM or SIGINT)."""
+                px4_params: dict[str, float] | None = None, truth: TruthVehicle | None = None,
+                status_path: Path | None = None) -> dict[str, Any]:
+    """Run the emulated vehicle until ``stop`` is set (by default: SIGTERM or SIGINT); with
+    ``status_path``, keep :func:`rig_status` there, written every STATUS_PERIOD_S and at the end."""
     loop = asyncio.get_running_loop()
     stop = stop or asyncio.Event()
     # Five threads share the interpreter (physics, two serial devices, the NatNet stream, this
@@ -218,11 +231,13 @@ async def serve(cfg: VehicleConfig, scene: Scene, seed: int, endpoints_path: Pat
         vehicle = EmulatedVehicle(cfg, scene, seed, px4_params, truth)
         async with vehicle as endpoints:
             if endpoints_path is not None:
-                write_endpoints(endpoints_path, endpoints)
+                write_json_atomically(endpoints_path, endpoints)
             announce(json.dumps(endpoints))
             while not stop.is_set():
                 with contextlib.suppress(asyncio.TimeoutError):
-                    await asyncio.wait_for(stop.wait(), timeout=0.5)
+                    await asyncio.wait_for(stop.wait(), timeout=STATUS_PERIOD_S)
+                if status_path is not None:
+                    write_json_atomically(status_path, rig_status(vehicle))
                 if vehicle.px4.error is not None:  # the physics thread died: nothing left to serve
                     raise RuntimeError(f"the PX4 emulator stopped: {vehicle.px4.error!r}")
         return endpoints
@@ -235,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--endpoints-json", type=Path, help="write the endpoints here")
     parser.add_argument("--spec-json", type=Path, help="vehicle config, scene and seed (from the emulated backend)")
+    parser.add_argument("--status-json", type=Path, help="keep the rig's status here (how far the world fell behind the wall clock)")
     parser.add_argument("--vehicle", type=Path, help="vehicle config TOML (default: the shipped S-650)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--truth", default="randomized", help="the simulated vehicle: nominal, randomized or a truth file")
@@ -246,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         scene, seed = Scene(), args.seed  # an empty floor; `aerograsp emulate --mission` takes a mission's scene
         truth = make_truth(args.truth, cfg, seed)
     asyncio.run(serve(cfg, scene, seed, args.endpoints_json,
-                      announce=lambda text: print(text, flush=True), truth=truth))
+                      announce=lambda text: print(text, flush=True), truth=truth, status_path=args.status_json))
     return 0
 
 

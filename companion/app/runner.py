@@ -164,6 +164,9 @@ async def fly_session(be: Backend, cfg: VehicleConfig, mission, *, controller: s
                         wall_time_s=time.monotonic() - wall0, log_path=log_path, truth=truth_summary)
     summary["takeover"] = takeover
     summary["gains"] = gains.as_dict()
+    rig = be.rig_report()
+    if rig is not None:
+        summary["emulator"] = rig
     if annotate is not None:
         annotate(summary)
     if log.failure is not None:  # the flight flew; its log stopped short
@@ -252,6 +255,10 @@ def _print_summary(summary: dict) -> None:
     loop = summary["loop"]
     print(f"outcome: {summary['outcome']} · {grasp} · {summary['sim_time_s']:.1f} s simulated in "
           f"{summary['wall_time_s']:.1f} s · loop {loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns")
+    rig = summary.get("emulator")
+    if rig is not None and rig["behind_wall_clock"]:
+        print(f"the emulated vehicle fell {1e3 * rig['max_lag_s']:.0f} ms behind the wall clock (at t = "
+              f"{rig['max_lag_world_t_s']:.1f} s): this test host was too slow for it, and this run's timing is the host's")
     if "figures_error" in summary:
         print(f"figures not drawn: {summary['figures_error']}")
     print(f"run directory: {Path(summary['log']).parent}")

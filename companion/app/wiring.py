@@ -7,6 +7,8 @@ the simulator is never imported on the vehicle and the drivers' libraries never 
 from __future__ import annotations
 
 import contextlib
+import functools
+import json
 import logging
 import os
 import sys
@@ -27,10 +29,20 @@ class Backend:
     truth: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None
     world: Any = None  # the simulated world, when there is one
     vehicle_truth: Any = None  # the simulator's true vehicle (sim.truth.TruthVehicle), when there is one
+    rig_status: Callable[[], dict | None] | None = None  # the emulators' own report, on the emulated backend
 
     def truth_summary(self, cfg: VehicleConfig) -> dict | None:
         """The summary's ``truth``: kind, seed, the true figures and their deviation from ``cfg``."""
         return self.vehicle_truth.summary(cfg) if self.vehicle_truth is not None else None
+
+    def rig_report(self) -> dict | None:
+        """How well the emulators kept the wall clock (``sim.emulated.rig_status``, as of their
+        last report), with ``behind_wall_clock`` when the world fell more than
+        EMULATOR_LAG_LIMIT_S behind; None off the emulated backend or without a report."""
+        report = self.rig_status() if self.rig_status is not None else None
+        if report is not None:
+            report = dict(report, behind_wall_clock=report["max_lag_s"] > EMULATOR_LAG_LIMIT_S)
+        return report
 
     def object_truth(self) -> tuple | None:
         """Where the scene's objects really are (``companion.types.ObjectPose`` each), for the
@@ -163,6 +175,9 @@ class _StartRetried:
 
 EMULATOR_START_TIMEOUT_S = 20.0  # ASM: the emulator process imports the simulator and builds its world
 EMULATOR_STOP_TIMEOUT_S = 5.0  # ASM
+# A world this far behind the wall clock feeds the companion states five of its ticks old: the
+# run's timing (and what depends on it: a grasp, a timeout) is then the test host's, not the vehicle's.
+EMULATOR_LAG_LIMIT_S = 0.025  # ASM
 
 
 def _last_line(path) -> str:
@@ -173,7 +188,6 @@ def _last_line(path) -> str:
 @contextlib.contextmanager
 def emulated_backend(cfg: VehicleConfig, mission, seed: int, truth=None):
     """The real drivers against the device emulators, which run the plant in a separate process."""
-    import json
     import subprocess
     import tempfile
     import time
@@ -185,10 +199,11 @@ def emulated_backend(cfg: VehicleConfig, mission, seed: int, truth=None):
 
     with tempfile.TemporaryDirectory(prefix="aerograsp-emulated-") as tmp:
         spec_path, endpoints_path, stderr_path = Path(tmp, "spec.json"), Path(tmp, "endpoints.json"), Path(tmp, "stderr")
+        status_path = Path(tmp, "status.json")
         spec_path.write_text(spec_json(cfg, scene_for(mission), seed, truth), encoding="utf-8")
         with open(stderr_path, "wb") as stderr:
             process = subprocess.Popen([sys.executable, "-m", "sim.emulated", "--spec-json", str(spec_path),
-                                        "--endpoints-json", str(endpoints_path)],
+                                        "--endpoints-json", str(endpoints_path), "--status-json", str(status_path)],
                                        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=stderr)
         try:
             deadline = time.monotonic() + EMULATOR_START_TIMEOUT_S
@@ -202,7 +217,7 @@ def emulated_backend(cfg: VehicleConfig, mission, seed: int, truth=None):
                 time.sleep(0.05)
             endpoints = json.loads(endpoints_path.read_text(encoding="utf-8"))
             yield Backend("emulated", _driver_ports(cfg, emulator_site(endpoints)), truth=None, world=None,
-                          vehicle_truth=truth)
+                          vehicle_truth=truth, rig_status=functools.partial(_read_status, status_path))
         finally:
             process.terminate()
             try:
@@ -210,6 +225,13 @@ def emulated_backend(cfg: VehicleConfig, mission, seed: int, truth=None):
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
+
+
+def _read_status(path) -> dict | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):  # not written yet: the emulators report every STATUS_PERIOD_S
+        return None
 
 
 def emulator_site(endpoints: dict) -> SiteConfig:

@@ -312,6 +312,7 @@ class Px4Emulator:
         self.commands: list[CommandRecord] = []
         self.heartbeats_from_companion = 0
         self.max_lag_s = 0.0  # how far the world fell behind wall-clock time
+        self.max_lag_world_t_s = math.nan  # the world's time when it was furthest behind
         self.error: Exception | None = None  # what stopped the emulator thread, if anything
 
     # --- lifecycle ------------------------------------------------------------------------------
@@ -366,7 +367,9 @@ class Px4Emulator:
                 now = time.monotonic()
                 target_s = self._world_t0 + (now - self._wall0)
                 self.world.step_to(min(target_s, self.world.t_s + PHYSICS_CHUNK_S))
-                self.max_lag_s = max(self.max_lag_s, target_s - self.world.t_s)
+                lag_s = target_s - self.world.t_s
+                if lag_s > self.max_lag_s:
+                    self.max_lag_s, self.max_lag_world_t_s = lag_s, self.world.t_s
                 self._show_state(now)
                 self._send_streams(now)
             next_due = min(self._next_due.values(), default=now + PHYSICS_CHUNK_S)
