@@ -2,9 +2,9 @@
 
     python benchmarks/emulated_loop.py [--mission pick-and-place] [--repeats 3] [--controller adaptive]
 
-Flies the mission as ``aerograsp run MISSION --backend emulated`` does (the emulators, and the
-plant behind them, in their own process; MAVSDK, NatNet, Dynamixel and Jrk drivers in this one)
-and prints, per flight, the loop's ticks and overruns (a tick that ends past the next deadline),
+Flies the mission through the emulated backend as ``aerograsp run MISSION --backend emulated``
+does (the emulators, and the plant behind them, in their own process; MAVSDK, NatNet, Dynamixel
+and Jrk drivers in this one), on the shipped vehicle as its own truth (nominal), and prints, per flight, the loop's ticks and overruns (a tick that ends past the next deadline),
 the share of overruns (aim ≤ 1 %), the tick's own duration (median, p99, max), how late the
 ticks started (p99, max), so that an overrun can be told apart: a long tick, or a late wake-up,
 and how far the emulated vehicle's world fell behind the wall clock (the rig's lag: on a host too
@@ -51,7 +51,11 @@ def fly_emulated(cfg, mission, seed: int, controller: str, log_path: Path):
     with emulated_backend(cfg, mission, seed) as backend:
         log = FlightLog(log_path, metadata={"mission": mission.id, "controller": controller},
                         scene=LogScene.of(cfg, mission))
-        session = TimedSession(cfg, mission, backend.ports, controller=controller, log=log)
+        try:
+            session = TimedSession(cfg, mission, backend.ports, controller=controller, log=log)
+        except BaseException:  # the session closes its log once it runs
+            log.close()
+            raise
         result = asyncio.run(session.run())
         rig = backend.rig_report()
     return result, np.asarray(session.lateness_s), np.asarray(session.duration_s), rig

@@ -171,7 +171,7 @@ def rotation_vector(q_wxyz: np.ndarray) -> np.ndarray:
 def euler_zyx_to_rotmat(rpy_rad: np.ndarray) -> np.ndarray:
     """R_BW of the paper's eq. (2) from (φ, θ, ψ): body-to-world."""
     rpy = np.asarray(rpy_rad, dtype=float)
-    if rpy.ndim == 1:
+    if rpy.shape == (3,) and np.isfinite(rpy).all():  # one attitude (math refuses ±inf, numpy gives NaN)
         f, t, p = rpy.tolist()
         cf, sf, ct, st, cp, sp = math.cos(f), math.sin(f), math.cos(t), math.sin(t), math.cos(p), math.sin(p)
         return np.array([[cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
@@ -296,19 +296,19 @@ def wrap_angle(angle_rad: np.ndarray) -> np.ndarray:
 
 # --- ENU/NED, FLU/FRD ----------------------------------------------------------------------------
 
-_Z_FLIP = np.array([1.0, 1.0, -1.0])
-_YZ_FLIP = np.array([1.0, -1.0, -1.0])
-
-
 def enu_to_ned(v_enu: np.ndarray) -> np.ndarray:
-    return np.asarray(v_enu, dtype=float)[..., [1, 0, 2]] * _Z_FLIP
+    out = np.asarray(v_enu, dtype=float)[..., [1, 0, 2]]  # a copy, cheaper than stacking columns
+    np.negative(out[..., 2], out=out[..., 2])
+    return out
 
 
 ned_to_enu = enu_to_ned  # the swap is an involution
 
 
 def flu_to_frd(v_flu: np.ndarray) -> np.ndarray:
-    return np.asarray(v_flu, dtype=float) * _YZ_FLIP
+    out = np.asarray(v_flu, dtype=float)[..., [0, 1, 2]]
+    np.negative(out[..., 1:], out=out[..., 1:])
+    return out
 
 
 frd_to_flu = flu_to_frd

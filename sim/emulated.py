@@ -11,8 +11,9 @@ Dynamixel and Jrk emulators read and drive that same world under the PX4 emulato
 * ``encoder``, ``band_switch``: the input-event FIFOs of the spool encoder and the band switch.
 
 Run it on its own (``aerograsp emulate`` or ``python -m sim.emulated``): it writes the endpoints
-as JSON (atomically: a reader never sees half a file) and serves until SIGTERM or SIGINT, then
-stops every emulator and removes its ptys and FIFOs. ``--spec-json`` gives the vehicle config, the
+as JSON (atomically: a reader never sees half a file), with ``--status-json`` keeps there how
+far its world fell behind the wall clock (:func:`rig_status`), and serves until SIGTERM or
+SIGINT, then stops every emulator and removes its ptys and FIFOs. ``--spec-json`` gives the vehicle config, the
 scene, the seed and the truth vehicle (what the ``emulated`` backend passes); without it the
 vehicle of ``--vehicle`` flies over an empty floor (``aerograsp emulate --mission`` takes a
 mission's scene: missions are the composition root's, which ``sim`` never imports).
@@ -56,8 +57,8 @@ GIL_SWITCH_INTERVAL_S = 0.0005  # ASM: CPython's default is 5 ms
 # stale" holds and a 283 ms setpoint gap at the vehicle, while the companion's ticks never spaced
 # more than 12.5 ms); freezing what has survived this long keeps each collection to what is new.
 GC_FREEZE_PERIOD_S = 5.0  # ASM
-NATNET_DATA_PORT = 1511
-STATUS_PERIOD_S = 0.5  # ASM: how stale the rig's status may be when a flight ends  # SRC: Motive's default data port (announced; frames go unicast)
+NATNET_DATA_PORT = 1511  # SRC: Motive's default data port (announced; frames go unicast)
+STATUS_PERIOD_S = 0.5  # ASM: how stale the rig's status may be when a flight ends
 
 
 class _LockedWorld:
@@ -204,12 +205,20 @@ def write_json_atomically(path: Path, data: dict[str, Any]) -> None:
 
 
 def rig_status(vehicle: "EmulatedVehicle") -> dict[str, Any]:
-    """How well the emulated vehicle kept the wall clock: the furthest its world fell behind, and
-    when. A world behind the wall clock hands the companion old states, late (the companion's
-    clock, its timeouts among them, runs on), so timing figures of such a run are the rig's."""
+    """How well the emulated vehicle kept the wall clock while armed: the furthest its world fell
+    behind, and the world's time then (None before it ever fell behind). A world behind the wall
+    clock hands the companion old states, late (the companion's clock, its timeouts among them,
+    runs on), so timing figures of such a run are the rig's."""
     px4 = vehicle.px4
-    at = px4.max_lag_world_t_s
-    return {"world_t_s": px4.world.t_s, "max_lag_s": px4.max_lag_s, "max_lag_world_t_s": None if math.isnan(at) else at}
+    lag_s, at_s = px4.max_lag  # one tuple, replaced whole by the physics thread: never a torn pair
+    return {"world_t_s": px4.world_t_s, "max_lag_s": lag_s, "max_lag_world_t_s": None if math.isnan(at_s) else at_s}
+
+
+def _write_status(path: Path, vehicle: "EmulatedVehicle") -> None:
+    try:
+        write_json_atomically(path, rig_status(vehicle))
+    except OSError as exc:  # a diagnostic: the vehicle flies on without it
+        print(f"emulator status {path}: cannot write ({exc.strerror or exc})", file=sys.stderr, flush=True)
 
 
 async def serve(cfg: VehicleConfig, scene: Scene, seed: int, endpoints_path: Path | None,
@@ -234,12 +243,14 @@ async def serve(cfg: VehicleConfig, scene: Scene, seed: int, endpoints_path: Pat
                 write_json_atomically(endpoints_path, endpoints)
             announce(json.dumps(endpoints))
             while not stop.is_set():
+                if status_path is not None:
+                    _write_status(status_path, vehicle)
                 with contextlib.suppress(asyncio.TimeoutError):
                     await asyncio.wait_for(stop.wait(), timeout=STATUS_PERIOD_S)
-                if status_path is not None:
-                    write_json_atomically(status_path, rig_status(vehicle))
                 if vehicle.px4.error is not None:  # the physics thread died: nothing left to serve
                     raise RuntimeError(f"the PX4 emulator stopped: {vehicle.px4.error!r}")
+            if status_path is not None:
+                _write_status(status_path, vehicle)
         return endpoints
     finally:
         for sig in signals:

@@ -108,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--seed", type=int, default=0, help=f"the sweep's seed: trial k's own seed derives from it (0…{SEED_MAX})")
     swp.add_argument("--truth", choices=TRUTH_KINDS, help="each trial's vehicle: randomized (the default, from its "
                                                           "seed) or nominal")
-    swp.add_argument("--out", type=Path, help="directory for sweep.json, the table and the figures "
+    swp.add_argument("--out", type=Path, help="directory for sweep.json, the table, the figures and the trials' "
+                                              "journal; the same sweep there again flies only the trials it lacks "
                                               "(default: runs/sweep-<mission>-seed<N>)")
     swp.add_argument("--gains", help=GAINS_HELP)
 

@@ -6,6 +6,8 @@ never followed by a traceback about a file it cannot write.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import sys
 from pathlib import Path
@@ -13,6 +15,7 @@ from pathlib import Path
 from companion.errors import ConfigError
 
 STDOUT = "-"
+LOCK_FILE = ".aerograsp.lock"
 
 
 def _blocking_file(path: Path) -> Path | None:
@@ -84,3 +87,15 @@ def shipped_dir(folder: str) -> Path:
     checkout's own, else the copies a wheel installs under <prefix>/share/aerograsp/."""
     checkout = Path(__file__).resolve().parents[2] / folder
     return checkout if checkout.is_dir() else Path(sys.prefix) / "share" / "aerograsp" / folder
+
+
+@contextlib.contextmanager
+def directory_lock(flag: str, directory: Path, command: str):
+    """Hold ``directory`` for this process while ``command`` works in it: a second one there is
+    refused (the lock goes with the process, however it ends)."""
+    with open(Path(directory) / LOCK_FILE, "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ConfigError(f"{flag} = {str(directory)!r}: another aerograsp {command} is working there now") from None
+        yield

@@ -28,7 +28,7 @@ from companion.runtime.logview import LogScene
 from companion.app.report import (DOF_KEYS, RUN_LOG_NAME, closed_by_of, comparison_table, controller_comparison, find_logs, report_from_log,
                      report_from_logs)
 from companion.app.report import paper_rows as _paper_rows
-from companion.app.outputs import prepare_output_dir, shipped_dir
+from companion.app.outputs import directory_lock, prepare_output_dir, shipped_dir
 from companion.app.gains import PAPER_GAINS, TUNED_PREFIX, GainSet, apply_gains
 from companion.app.wiring import Backend, open_backend, simulated_truth, trial_backend, trial_conditions
 
@@ -257,8 +257,10 @@ def _print_summary(summary: dict) -> None:
           f"{summary['wall_time_s']:.1f} s · loop {loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns")
     rig = summary.get("emulator")
     if rig is not None and rig["behind_wall_clock"]:
-        print(f"the emulated vehicle fell {1e3 * rig['max_lag_s']:.0f} ms behind the wall clock (at t = "
-              f"{rig['max_lag_world_t_s']:.1f} s): this test host was too slow for it, and this run's timing is the host's")
+        at_s = rig["max_lag_world_t_s"]
+        when = f"at the emulated world's t = {at_s:.1f} s" if at_s is not None else "at an unknown time"
+        print(f"the emulated vehicle fell {1e3 * rig['max_lag_s']:.0f} ms behind the wall clock ({when}): "
+              "this test host was too slow for it, and this run's timing is the host's")
     if "figures_error" in summary:
         print(f"figures not drawn: {summary['figures_error']}")
     print(f"run directory: {Path(summary['log']).parent}")
@@ -328,12 +330,17 @@ def sweep_command(args) -> dict:
                            truth=args.truth or "randomized",
                            controller_vehicles=tuple((c, v) for c, v in vehicles.items() if v is not cfg))
     engine_name, address = _engine_choice(args)
+    # the default directory names what its journal's trials were flown for, so that another sweep
+    # gets its own and the same one resumes there
+    variant = "".join(f"-{part}" for part in (plan.truth if plan.truth != "randomized" else None,
+                                               Path(gains.name).stem if gains.controller is not None else None) if part)
     out = prepare_output_dir("--out", args.out if args.out is not None else
-                             RUNS_DIR / f"sweep-{mission.id.replace(':', '-')}-seed{args.seed}")
+                             RUNS_DIR / f"sweep-{mission.id.replace(':', '-')}{variant}-seed{args.seed}")
     bar = sweep.SweepProgressBar() if not args.quiet else None
     try:
-        with sweep.engine_for(engine_name, args.workers, address) as engine:
-            result = sweep.run_sweep(plan, engine, bar)
+        with directory_lock("--out", out, "sweep"), contextlib.closing(sweep.SweepJournal(out, plan)) as journal, \
+                sweep.engine_for(engine_name, args.workers, address) as engine:
+            result = sweep.run_sweep(plan, engine, bar, journal)
     finally:
         if bar is not None:
             bar.close()
@@ -385,7 +392,7 @@ def tune_command(args) -> dict:
     storage = args.storage or f"sqlite:///{(out / tune.STUDY_FILE).resolve()}"
     bar = tune.TuneProgressBar(args.controller) if not args.quiet else None
     try:
-        with tune.study_lock(out), sweep.engine_for(engine_name, args.workers, address) as engine:
+        with directory_lock("--out", out, "tune"), sweep.engine_for(engine_name, args.workers, address) as engine:
             result = tune.tune(setup, tune.sweep_evaluator(setup, engine), storage, bar, shared=args.storage is not None)
     finally:
         if bar is not None:

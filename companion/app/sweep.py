@@ -19,6 +19,14 @@ engine and every number of workers gives the same per-trial results.
 Per controller the summary gives the success rate with its Wilson 95 % interval, the failure
 kinds with their counts, and the median and 95th percentile of each RMS column over its
 successful trials.
+
+Nothing flown is lost: each finished chunk of trials is appended to the sweep directory's
+journal (``trials.jsonl``, :class:`SweepJournal`) and synced. The same command run again on the
+same directory flies only the trials the journal lacks — after Ctrl-C, a crash, or with a larger
+``--trials`` or another controller (trial k is the same flight whatever the sweep's size) — and
+gives the same ``sweep.json`` as one uninterrupted sweep. A journal of another sweep (another
+mission, seed, truth, software version or flight code, or a controller's vehicle or gains) is
+refused.
 """
 
 from __future__ import annotations
@@ -27,6 +35,9 @@ import asyncio
 import contextlib
 import enum
 import functools
+import hashlib
+import importlib.util
+import json
 import logging
 import math
 import multiprocessing
@@ -45,6 +56,7 @@ from companion.core.flight_core import OutcomeKind
 from companion.core.metrics import DOF_KEYS
 from companion import __version__
 from companion.errors import ConfigError, field_error
+from companion.runtime.flightlog import dumps_json_safe, to_json_safe
 from companion.runtime.session import FlightSession
 from missions import Mission
 
@@ -55,6 +67,9 @@ WORKERS_PER_CORE_MAX = 4  # more local workers than this per core only queue for
 DASK_SCHEME = "tcp://"
 DASK_CONNECT_TIMEOUT_S = 10.0  # ASM: a scheduler on the lab network answers well within this
 SWEEP_FILE = "sweep.json"
+JOURNAL_FILE = "trials.jsonl"
+JOURNAL_FORMAT = "aerograsp sweep journal 1"
+FLIGHT_PACKAGES = ("companion", "sim", "missions")  # what a simulated trial runs
 TABLE_FILE = "sweep_table.txt"
 
 
@@ -183,11 +198,111 @@ def fly_chunk(plan: SweepPlan, controller: str, indices: Sequence[int]) -> list[
     return [fly_trial(plan, controller, index) for index in indices]
 
 
-def chunks(trials: int, workers: int) -> list[tuple[int, ...]]:
-    """The trial indices split into contiguous chunks, a few per worker."""
-    count = max(1, min(trials, workers * CHUNKS_PER_WORKER))
-    bounds = np.linspace(0, trials, count + 1).round().astype(int)
-    return [tuple(range(a, b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+def chunks(indices: Sequence[int], workers: int) -> list[tuple[int, ...]]:
+    """The trial indices, in their order, split into consecutive chunks, a few per worker."""
+    indices = tuple(indices)
+    count = max(1, min(len(indices), workers * CHUNKS_PER_WORKER))
+    bounds = np.linspace(0, len(indices), count + 1).round().astype(int)
+    return [indices[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def contents_sha(*objects) -> str:
+    """A short digest of what ``objects`` hold (configs, missions: dataclasses as JSON)."""
+    return hashlib.sha256(dumps_json_safe(list(objects)).encode()).hexdigest()[:16]
+
+
+@functools.cache
+def flight_code_sha() -> str:
+    """A short digest of the code a trial flies (the companion, the simulator, the missions), so
+    that trials flown before an edit of a working copy are never mixed with trials flown after
+    it: a version number names a release, not a working copy."""
+    digest = hashlib.sha256()
+    for name in FLIGHT_PACKAGES:  # found, not imported: the simulator is the composition root's to import
+        package = Path(next(iter(importlib.util.find_spec(name).submodule_search_locations)))
+        for path in sorted(package.rglob("*.py")):
+            digest.update(path.relative_to(package.parent).as_posix().encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+class SweepJournal:
+    """The trials a sweep directory has flown, one JSON line each after a first line naming the
+    sweep they belong to; every line is synced as it is written. A last line cut short by a crash
+    is dropped (its trials are flown again); any other damage is refused."""
+
+    def __init__(self, directory: Path, plan: SweepPlan):
+        self.path = Path(directory) / JOURNAL_FILE
+        self._flag = f"--out = {str(directory)!r}"
+        self._identity = {"format": JOURNAL_FORMAT, "mission": plan.mission.id, "mission_sha": contents_sha(plan.mission),
+                          "seed": plan.seed, "truth": plan.truth, "software_version": software_version(),
+                          "flight_code_sha": flight_code_sha()}
+        self._vehicles = {c: contents_sha(plan.vehicle_for(c)) for c in plan.controllers}
+        self._done: dict[str, dict[int, dict]] = {}
+        try:
+            self._file = open(self.path, "r+b" if self.path.exists() else "w+b")
+        except OSError as exc:
+            raise ConfigError(f"{self._flag}: cannot open its journal {JOURNAL_FILE} ({exc.strerror or exc})") from None
+        try:
+            self._read()
+        except BaseException:
+            self._file.close()
+            raise
+
+    def _read(self) -> None:
+        data = self._file.read()
+        whole = data[:data.rfind(b"\n") + 1]  # a line without its newline was being written when the sweep stopped
+        lines = whole.decode("utf-8", errors="replace").splitlines()
+        header_start = json.dumps({"format": JOURNAL_FORMAT})[:-1].encode()
+        if not lines and not (header_start.startswith(data) or data.startswith(header_start)):
+            raise self._not_a_journal()
+        if not lines:  # new, or its first line was being written
+            self._file.seek(0)
+            self._file.truncate()
+            self._write(self._identity)
+            return
+        try:
+            header = json.loads(lines[0])
+        except ValueError:
+            header = None
+        if not isinstance(header, dict) or header.get("format") != JOURNAL_FORMAT:
+            raise self._not_a_journal()
+        changed = sorted(k for k in self._identity if header.get(k) != self._identity[k])
+        if changed:
+            raise ConfigError(f"{self._flag}: its trials were flown for another sweep (it differs in "
+                              f"{', '.join(changed)}); sweep into another directory")
+        for number, line in enumerate(lines[1:], start=2):
+            try:
+                entry = json.loads(line)
+                controller, trial = entry["controller"], entry["trial"]
+                index = int(trial["index"])
+            except (ValueError, KeyError, TypeError):
+                raise ConfigError(f"{self._flag}: {JOURNAL_FILE} line {number} is damaged; "
+                                  "move the file away to fly every trial again") from None
+            if controller in self._vehicles and entry.get("vehicle_sha") != self._vehicles[controller]:
+                raise ConfigError(f"{self._flag}: its {controller} trials were flown with another vehicle or gain "
+                                  "set; sweep into another directory")
+            self._done.setdefault(controller, {})[index] = trial
+        self._file.seek(len(whole))
+        self._file.truncate()
+
+    def _not_a_journal(self) -> ConfigError:
+        return ConfigError(f"{self._flag}: {JOURNAL_FILE} there is not an aerograsp sweep journal; "
+                           "sweep into another directory")
+
+    def _write(self, entry: dict) -> None:
+        self._file.write(json.dumps(entry, default=to_json_safe).encode() + b"\n")
+
+    def done(self, controller: str) -> dict[int, dict]:
+        """The trials of ``controller`` already flown, by index."""
+        return dict(self._done.get(controller, {}))
+
+    def append(self, controller: str, records: Sequence[dict]) -> None:
+        for record in records:
+            self._write({"controller": controller, "vehicle_sha": self._vehicles[controller], "trial": record})
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        self._file.close()
 
 
 # --- engines -------------------------------------------------------------------------------------
@@ -344,18 +459,24 @@ def summarize_controller(records: Sequence[dict]) -> dict:
 Progress = Callable[[str, int, int, int], None]  # (controller, done, successes, trials)
 
 
-def run_sweep(plan: SweepPlan, engine, progress: Progress | None = None) -> dict:
-    """Fly every trial of ``plan`` on ``engine``; the sweep's JSON document."""
+def run_sweep(plan: SweepPlan, engine, progress: Progress | None = None, journal: SweepJournal | None = None) -> dict:
+    """Fly every trial of ``plan`` on ``engine`` (with ``journal``: those it lacks, each chunk
+    written to it as it lands); the sweep's JSON document."""
     mission = plan.mission
     wall0 = time.monotonic()
-    work = chunks(plan.trials, engine.workers)
     everything: list[dict] = []
     controllers = {}
+    resumed = 0
     for controller in plan.controllers:
-        records: list[dict] = []
+        known = journal.done(controller) if journal is not None else {}
+        records = [known[k] for k in range(plan.trials) if k in known]
+        resumed += len(records)
+        work = chunks([k for k in range(plan.trials) if k not in known], engine.workers)
         if progress is not None:
-            progress(controller, 0, 0, plan.trials)
-        for done in engine.run(plan, controller, work):
+            progress(controller, len(records), sum(r["success"] for r in records), plan.trials)
+        for done in engine.run(plan, controller, work) if work else ():
+            if journal is not None:
+                journal.append(controller, done)
             records.extend(done)
             if progress is not None:
                 progress(controller, len(records), sum(r["success"] for r in records), plan.trials)
@@ -364,7 +485,7 @@ def run_sweep(plan: SweepPlan, engine, progress: Progress | None = None) -> dict
         everything.extend(records)
     return {"mission": mission.id, "truth": plan.truth, "seed": plan.seed, "engine": engine.name,
             "workers": engine.workers, "dask_address": engine.address,
-            "wall_time_s": time.monotonic() - wall0,
+            "wall_time_s": time.monotonic() - wall0, "resumed_trials": resumed,
             "sim_time_s": float(np.nansum([r["sim_time_s"] for r in everything])),
             "trials_per_controller": plan.trials, "controllers": controllers, "trials": everything}
 

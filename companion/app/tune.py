@@ -25,9 +25,6 @@ with the training set of the search that found the base gains.
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
-import hashlib
 import math
 import os
 import time
@@ -46,12 +43,11 @@ from companion.runtime.flightlog import dumps_json_safe
 
 from .gains import GainSet, gains_file_text
 from .report import LAW, closed_by
-from .sweep import SweepPlan, run_sweep, software_version, summarize_controller, trial_seed
+from .sweep import SweepPlan, contents_sha, run_sweep, software_version, summarize_controller, trial_seed
 
 TUNE_FILE = "tune.json"
 TABLE_FILE = "tune_table.txt"
 STUDY_FILE = "study.sqlite3"
-LOCK_FILE = "study.lock"
 MAX_BUDGET = 10_000
 MAX_TRIALS_PER_EVAL = 10_000
 # The objective's secondary units (ASM): an RMS of 1 cm or 1° costs 1; so do 10 % of the
@@ -158,7 +154,7 @@ class TuneSetup:
     def identity(self) -> dict:
         """What a resumed study must have been made for: the vehicle (gains included) and the
         mission by their contents, the trials, the search space and the software."""
-        contents = hashlib.sha256(dumps_json_safe([self.cfg, self.mission]).encode()).hexdigest()[:16]
+        contents = contents_sha(self.cfg, self.mission)
         return {"controller": self.controller, "mission": self.mission.id, "trials_per_eval": self.trials_per_eval,
                 "seed": self.seed, "truth": self.truth, "vehicle_and_mission": contents,
                 "software_version": software_version(), "space": [[d.name, d.field, d.lo, d.hi] for d in self.space]}
@@ -239,17 +235,6 @@ def open_study(setup: TuneSetup, storage: str, shared: bool):
     if not any(t.user_attrs.get("base_gains") for t in study.get_trials(deepcopy=False, states=live)):
         study.enqueue_trial({dim.name: 1.0 for dim in setup.space}, user_attrs={"base_gains": True})
     return study
-
-
-@contextlib.contextmanager
-def study_lock(directory: Path):
-    """Hold the run directory's study for this process: a second search there is refused."""
-    with open(directory / LOCK_FILE, "w") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise ConfigError(f"--out = {str(directory)!r}: another aerograsp tune is searching this study now") from None
-        yield
 
 
 def tune(setup: TuneSetup, evaluate: Evaluate, storage: str, progress: Callable[[int, int, float], None] | None = None,

@@ -10,6 +10,7 @@ import contextlib
 import functools
 import json
 import logging
+import math
 import os
 import sys
 from dataclasses import dataclass
@@ -37,7 +38,7 @@ class Backend:
 
     def rig_report(self) -> dict | None:
         """How well the emulators kept the wall clock (``sim.emulated.rig_status``, as of their
-        last report), with ``behind_wall_clock`` when the world fell more than
+        last report) and ``behind_wall_clock``: whether the world fell more than
         EMULATOR_LAG_LIMIT_S behind; None off the emulated backend or without a report."""
         report = self.rig_status() if self.rig_status is not None else None
         if report is not None:
@@ -228,10 +229,19 @@ def emulated_backend(cfg: VehicleConfig, mission, seed: int, truth=None):
 
 
 def _read_status(path) -> dict | None:
+    """The emulators' last report, or None: not written yet, or not one (it is a diagnostic: a
+    flight's summary never fails on it)."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):  # not written yet: the emulators report every STATUS_PERIOD_S
+        report = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
         return None
+    if not isinstance(report, dict):
+        return None
+    lag_s, at_s = report.get("max_lag_s"), report.get("max_lag_world_t_s")
+    if not (isinstance(lag_s, (int, float)) and math.isfinite(lag_s)) \
+            or not (at_s is None or isinstance(at_s, (int, float))):
+        return None
+    return report
 
 
 def emulator_site(endpoints: dict) -> SiteConfig:

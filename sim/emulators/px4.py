@@ -311,8 +311,10 @@ class Px4Emulator:
         self.odometry: list[OdometryRecord] = []
         self.commands: list[CommandRecord] = []
         self.heartbeats_from_companion = 0
-        self.max_lag_s = 0.0  # how far the world fell behind wall-clock time
-        self.max_lag_world_t_s = math.nan  # the world's time when it was furthest behind
+        # while armed: how far the world fell furthest behind wall-clock time, and the world's time
+        # then; one tuple, replaced whole, so that another thread never reads half of it
+        self.max_lag: tuple[float, float] = (0.0, math.nan)
+        self.world_t_s = 0.0  # the world's time after the last physics chunk, for other threads
         self.error: Exception | None = None  # what stopped the emulator thread, if anything
 
     # --- lifecycle ------------------------------------------------------------------------------
@@ -367,9 +369,10 @@ class Px4Emulator:
                 now = time.monotonic()
                 target_s = self._world_t0 + (now - self._wall0)
                 self.world.step_to(min(target_s, self.world.t_s + PHYSICS_CHUNK_S))
-                lag_s = target_s - self.world.t_s
-                if lag_s > self.max_lag_s:
-                    self.max_lag_s, self.max_lag_world_t_s = lag_s, self.world.t_s
+                self.world_t_s = self.world.t_s
+                lag_s = target_s - self.world_t_s
+                if lag_s > self.max_lag[0] and self.world.commander.armed:
+                    self.max_lag = (lag_s, self.world_t_s)
                 self._show_state(now)
                 self._send_streams(now)
             next_due = min(self._next_due.values(), default=now + PHYSICS_CHUNK_S)

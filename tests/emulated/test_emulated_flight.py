@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from companion.app.wiring import EMULATOR_LAG_LIMIT_S
 from companion.runtime.flightlog import read_log
 
 DATA = Path(__file__).parent.parent / "data"
@@ -24,10 +25,10 @@ def test_pick_and_place_grasps_and_releases_through_every_real_driver(tmp_path):
         capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     s = json.loads(summary_path.read_text())
-    rig = s["emulator"]  # the emulators' report: a world behind the wall clock explains a failure here
-    assert 0.0 <= rig["max_lag_s"] < 5.0 and rig["world_t_s"] > 30.0
-    assert rig["behind_wall_clock"] == (rig["max_lag_s"] > 0.025)
+    rig = s.get("emulator")  # the emulators' report: a world behind the wall clock explains a failure here
     assert s["backend"] == "emulated" and s["outcome"] == "completed", rig
+    assert 0.0 <= rig["max_lag_s"] < 5.0 and rig["world_t_s"] > 30.0
+    assert rig["behind_wall_clock"] == (rig["max_lag_s"] > EMULATOR_LAG_LIMIT_S)
     g = s["grasp"]
     assert g["triggered"] and g["held"] and 10.5 < g["t_s"] < 13.0 and 30.0 < g["released_t_s"] < 36.0
     # measured: x 0.056 m, y 0.013 m, as on the simulator (0.051, 0.013)

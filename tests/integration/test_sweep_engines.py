@@ -1,13 +1,15 @@
 """``aerograsp sweep`` end to end, on the short hover mission (CI's budget): the same trials on
 one local worker process and on a two-worker Dask cluster on loopback give exactly the same
 per-trial results, ``aerograsp run --trial SEED`` flies a trial alone to the same result with
-its log and figures, and Ctrl-C stops a sweep at once. (The grasp and the tray are judged by
+its log and figures, the same sweep again flies only its new trials, and Ctrl-C stops a sweep at
+once, keeping the trials that finished. (The grasp and the tray are judged by
 ``tests/unit/test_sweep.py``; the README's sweeps fly pick-and-place.)"""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -82,6 +84,20 @@ def test_run_trial_flies_a_sweep_trial_alone_to_the_same_result(sweeps, tmp_path
     assert (tmp_path / "run" / "flight.mcap").stat().st_size > 0 and (tmp_path / "run" / "errors_position.png").exists()
 
 
+def test_the_same_sweep_again_flies_only_its_new_trials(sweeps, tmp_path):
+    """Its journal resumes a sweep: the same command with one trial more, on a copy of its
+    directory, flies that trial alone and keeps the others' results to the last digit."""
+    before, directory = sweeps["processes"]
+    shutil.copytree(directory, tmp_path / "sweep")
+    args = [*SWEEP_ARGS, "--trials", str(TRIALS + 1), "--workers", "1", "--out", str(tmp_path / "sweep"),
+            "--json", str(tmp_path / "sweep.json")]
+    assert main(args) == 0
+    after = json.loads((tmp_path / "sweep.json").read_text())
+    assert after["resumed_trials"] == TRIALS and after["trials"][:TRIALS] == before["trials"]
+    assert after["trials"][TRIALS]["seed"] == trial_seed(11, TRIALS)
+    assert len((tmp_path / "sweep" / "trials.jsonl").read_text().splitlines()) == 1 + TRIALS + 1
+
+
 def test_ctrl_c_stops_a_sweep_at_once_with_its_workers(tmp_path):
     """The terminal's SIGINT reaches the whole process group: the workers leave it to the sweep,
     which stops them without waiting for the trials under way and exits 130 in one line."""
@@ -97,6 +113,9 @@ def test_ctrl_c_stops_a_sweep_at_once_with_its_workers(tmp_path):
         time.sleep(0.1)
     assert not _group_alive(process.pid)  # no worker left behind
     assert not (tmp_path / "sweep" / "sweep.json").exists()
+    header, *landed = (tmp_path / "sweep" / "trials.jsonl").read_text().splitlines()  # what finished is kept
+    assert json.loads(header)["seed"] == 11
+    assert all(json.loads(line)["trial"]["index"] < 40 for line in landed)
 
 
 def _group_alive(pgid: int) -> bool:

@@ -22,11 +22,13 @@ def test_a_world_past_the_limit_is_behind_the_wall_clock_and_one_within_it_is_no
     assert Backend("sim", ports=None).rig_report() is None  # the simulator keeps no wall clock
 
 
-def test_a_status_file_not_yet_written_or_cut_short_reads_as_no_report(tmp_path):
+def test_a_status_file_not_yet_written_cut_short_or_of_another_shape_reads_as_no_report(tmp_path):
     path = tmp_path / "status.json"
     assert _read_status(path) is None
-    path.write_text('{"max_lag_s": 0.0', encoding="utf-8")
-    assert _read_status(path) is None
+    for text in ('{"max_lag_s": 0.0', "[0.1]", '{"world_t_s": 3.0}', '{"max_lag_s": "0.1"}', '{"max_lag_s": NaN}',
+                 '{"max_lag_s": 0.1, "max_lag_world_t_s": "late"}'):
+        path.write_text(text, encoding="utf-8")
+        assert _read_status(path) is None, text
     path.write_text(json.dumps({"world_t_s": 3.0, "max_lag_s": 0.01, "max_lag_world_t_s": 1.0}), encoding="utf-8")
     assert _read_status(path)["max_lag_s"] == 0.01
 
@@ -45,7 +47,9 @@ def _summary(rig):
 def test_run_says_when_the_host_was_too_slow_for_the_emulated_vehicle(capsys):
     _print_summary(_summary({"world_t_s": 41.0, "max_lag_s": 0.27, "max_lag_world_t_s": 11.3, "behind_wall_clock": True}))
     out = capsys.readouterr().out
-    assert "fell 270 ms behind the wall clock (at t = 11.3 s)" in out and "timing is the host's" in out
+    assert "fell 270 ms behind the wall clock (at the emulated world's t = 11.3 s)" in out and "timing is the host's" in out
+    _print_summary(_summary({"world_t_s": 41.0, "max_lag_s": 0.27, "max_lag_world_t_s": None, "behind_wall_clock": True}))
+    assert "fell 270 ms behind the wall clock (at an unknown time)" in capsys.readouterr().out
     for rig in ({"world_t_s": 41.0, "max_lag_s": 0.004, "max_lag_world_t_s": 0.1, "behind_wall_clock": False}, None):
         _print_summary(_summary(rig))
         assert "behind the wall clock" not in capsys.readouterr().out

@@ -148,9 +148,10 @@ def test_wilson_interval_matches_its_closed_form():
 
 def test_chunks_cover_every_trial_once_in_order():
     for trials_n, workers in ((1, 4), (7, 2), (1000, 2), (13, 8)):
-        parts = chunks(trials_n, workers)
+        parts = chunks(range(trials_n), workers)
         assert [k for part in parts for k in part] == list(range(trials_n))
         assert len(parts) <= workers * CHUNKS_PER_WORKER
+    assert chunks([2, 5, 6, 9], 1) == [(2,), (5,), (6,), (9,)] and chunks([], 2) == []
 
 
 def test_the_controller_summary_counts_failures_and_takes_quantiles_over_the_successful_trials():

@@ -11,6 +11,7 @@ import pytest
 
 from companion.app import gains as gainsets
 from companion.app import tune
+from companion.app.outputs import directory_lock
 from companion.app.sweep import trial_seed
 from companion.config import GAIN_KINDS, AdaptiveGains, AsmcGains, PidGains, load_vehicle, scaled_gains
 from companion.core.control import make_controller
@@ -227,11 +228,11 @@ def test_an_evaluation_of_the_base_gains_cut_short_is_queued_again(tmp_path):
 
 
 def test_a_second_search_in_the_same_directory_is_refused(tmp_path):
-    with tune.study_lock(tmp_path):
-        with pytest.raises(ConfigError, match="another aerograsp tune"):
-            with tune.study_lock(tmp_path):
+    with directory_lock("--out", tmp_path, "tune"):
+        with pytest.raises(ConfigError, match="another aerograsp tune is working there"):
+            with directory_lock("--out", tmp_path, "tune"):
                 pass
-    with tune.study_lock(tmp_path):  # released with the first
+    with directory_lock("--out", tmp_path, "tune"):  # released with the first
         pass
 
 
