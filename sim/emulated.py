@@ -214,11 +214,14 @@ def rig_status(vehicle: "EmulatedVehicle") -> dict[str, Any]:
     return {"world_t_s": px4.world_t_s, "max_lag_s": lag_s, "max_lag_world_t_s": None if math.isnan(at_s) else at_s}
 
 
-def _write_status(path: Path, vehicle: "EmulatedVehicle") -> None:
+def _write_status(path: Path, vehicle: "EmulatedVehicle") -> bool:
+    """Whether the status could be written (a diagnostic: the vehicle flies on without it)."""
     try:
         write_json_atomically(path, rig_status(vehicle))
-    except OSError as exc:  # a diagnostic: the vehicle flies on without it
-        print(f"emulator status {path}: cannot write ({exc.strerror or exc})", file=sys.stderr, flush=True)
+    except OSError as exc:
+        print(f"emulator status {path}: cannot write ({exc.strerror or exc}); no more status", file=sys.stderr, flush=True)
+        return False
+    return True
 
 
 async def serve(cfg: VehicleConfig, scene: Scene, seed: int, endpoints_path: Path | None,
@@ -243,8 +246,8 @@ async def serve(cfg: VehicleConfig, scene: Scene, seed: int, endpoints_path: Pat
                 write_json_atomically(endpoints_path, endpoints)
             announce(json.dumps(endpoints))
             while not stop.is_set():
-                if status_path is not None:
-                    _write_status(status_path, vehicle)
+                if status_path is not None and not _write_status(status_path, vehicle):
+                    status_path = None
                 with contextlib.suppress(asyncio.TimeoutError):
                     await asyncio.wait_for(stop.wait(), timeout=STATUS_PERIOD_S)
                 if vehicle.px4.error is not None:  # the physics thread died: nothing left to serve

@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                           "seed) or nominal")
     swp.add_argument("--out", type=Path, help="directory for sweep.json, the table, the figures and the trials' "
                                               "journal; the same sweep there again flies only the trials it lacks "
-                                              "(default: runs/sweep-<mission>-seed<N>)")
+                                              "(default: runs/sweep-<mission>[-nominal][-<gains>]-seed<N>)")
     swp.add_argument("--gains", help=GAINS_HELP)
 
     tun = sub.add_parser("tune", help="search a controller's gains (Optuna) on randomized trials, judged on held-out ones")

@@ -90,12 +90,18 @@ def shipped_dir(folder: str) -> Path:
 
 
 @contextlib.contextmanager
-def directory_lock(flag: str, directory: Path, command: str):
-    """Hold ``directory`` for this process while ``command`` works in it: a second one there is
-    refused (the lock goes with the process, however it ends)."""
-    with open(Path(directory) / LOCK_FILE, "w") as lock:
+def directory_lock(flag: str | None, directory: Path):
+    """Hold ``directory`` (named by ``flag``; None: a default one) for this process while a sweep
+    or a search works in it: a second one there is refused (the lock goes with the process,
+    however it ends)."""
+    where = f"{flag} = {str(directory)!r}" if flag else f"the directory {str(directory)!r}"
+    try:
+        lock = open(Path(directory) / LOCK_FILE, "a")
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot open its lock file {LOCK_FILE} ({exc.strerror or exc})") from None
+    with lock:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise ConfigError(f"{flag} = {str(directory)!r}: another aerograsp {command} is working there now") from None
+            raise ConfigError(f"{where}: another aerograsp sweep or tune is working there now") from None
         yield

@@ -338,7 +338,8 @@ def sweep_command(args) -> dict:
                              RUNS_DIR / f"sweep-{mission.id.replace(':', '-')}{variant}-seed{args.seed}")
     bar = sweep.SweepProgressBar() if not args.quiet else None
     try:
-        with directory_lock("--out", out, "sweep"), contextlib.closing(sweep.SweepJournal(out, plan)) as journal, \
+        flag = "--out" if args.out is not None else None
+        with directory_lock(flag, out), contextlib.closing(sweep.SweepJournal(out, plan, flag)) as journal, \
                 sweep.engine_for(engine_name, args.workers, address) as engine:
             result = sweep.run_sweep(plan, engine, bar, journal)
     finally:
@@ -392,7 +393,8 @@ def tune_command(args) -> dict:
     storage = args.storage or f"sqlite:///{(out / tune.STUDY_FILE).resolve()}"
     bar = tune.TuneProgressBar(args.controller) if not args.quiet else None
     try:
-        with directory_lock("--out", out, "tune"), sweep.engine_for(engine_name, args.workers, address) as engine:
+        with directory_lock("--out" if args.out is not None else None, out), \
+                sweep.engine_for(engine_name, args.workers, address) as engine:
             result = tune.tune(setup, tune.sweep_evaluator(setup, engine), storage, bar, shared=args.storage is not None)
     finally:
         if bar is not None:

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import enum
 import functools
 import hashlib
@@ -219,9 +220,22 @@ def flight_code_sha() -> str:
     digest = hashlib.sha256()
     for name in FLIGHT_PACKAGES:  # found, not imported: the simulator is the composition root's to import
         package = Path(next(iter(importlib.util.find_spec(name).submodule_search_locations)))
-        for path in sorted(package.rglob("*.py")):
-            digest.update(path.relative_to(package.parent).as_posix().encode() + b"\0" + path.read_bytes())
+        for path in sorted(p for p in package.rglob("*.py") if p.is_file()):  # not an editor's lock link
+            try:
+                text = path.read_bytes()
+            except OSError as exc:
+                raise ConfigError(f"cannot read {path} to tell which flight code this is ({exc.strerror or exc})") from None
+            name_bytes = path.relative_to(package.parent).as_posix().encode()
+            digest.update(len(name_bytes).to_bytes(4, "little") + name_bytes + len(text).to_bytes(8, "little") + text)
     return digest.hexdigest()[:16]
+
+
+def _is_journal_header(line: str) -> bool:
+    try:
+        header = json.loads(line)
+    except ValueError:
+        return False
+    return isinstance(header, dict) and header.get("format") == JOURNAL_FORMAT
 
 
 class SweepJournal:
@@ -229,10 +243,13 @@ class SweepJournal:
     sweep they belong to; every line is synced as it is written. A last line cut short by a crash
     is dropped (its trials are flown again); any other damage is refused."""
 
-    def __init__(self, directory: Path, plan: SweepPlan):
+    def __init__(self, directory: Path, plan: SweepPlan, flag: str | None = "--out"):
+        """``flag``: the option that named ``directory`` (None: the default one), for messages."""
         self.path = Path(directory) / JOURNAL_FILE
-        self._flag = f"--out = {str(directory)!r}"
-        self._identity = {"format": JOURNAL_FORMAT, "mission": plan.mission.id, "mission_sha": contents_sha(plan.mission),
+        self._flag = f"{flag} = {str(directory)!r}" if flag else f"the sweep directory {str(directory)!r}"
+        # the mission by what it says, not by the path it was read from
+        mission = dataclasses.replace(plan.mission, source="")
+        self._identity = {"format": JOURNAL_FORMAT, "mission": plan.mission.id, "mission_sha": contents_sha(mission),
                           "seed": plan.seed, "truth": plan.truth, "software_version": software_version(),
                           "flight_code_sha": flight_code_sha()}
         self._vehicles = {c: contents_sha(plan.vehicle_for(c)) for c in plan.controllers}
@@ -250,14 +267,12 @@ class SweepJournal:
     def _read(self) -> None:
         data = self._file.read()
         whole = data[:data.rfind(b"\n") + 1]  # a line without its newline was being written when the sweep stopped
-        lines = whole.decode("utf-8", errors="replace").splitlines()
+        lines = whole.decode("utf-8", errors="replace").split("\n")[:-1]
         header_start = json.dumps({"format": JOURNAL_FORMAT})[:-1].encode()
         if not lines and not (header_start.startswith(data) or data.startswith(header_start)):
             raise self._not_a_journal()
-        if not lines:  # new, or its first line was being written
-            self._file.seek(0)
-            self._file.truncate()
-            self._write(self._identity)
+        if len(lines) <= 1 and (not lines or _is_journal_header(lines[0])):  # no trial yet: start anew
+            self._start()
             return
         try:
             header = json.loads(lines[0])
@@ -265,31 +280,64 @@ class SweepJournal:
             header = None
         if not isinstance(header, dict) or header.get("format") != JOURNAL_FORMAT:
             raise self._not_a_journal()
-        changed = sorted(k for k in self._identity if header.get(k) != self._identity[k])
+        changed = [f"{k} ({header.get(k)!r} there, {self._identity[k]!r} here)"
+                   for k in self._identity if header.get(k) != self._identity[k]]
         if changed:
             raise ConfigError(f"{self._flag}: its trials were flown for another sweep (it differs in "
-                              f"{', '.join(changed)}); sweep into another directory")
+                              f"{', '.join(changed)}); {self._remedy}")
         for number, line in enumerate(lines[1:], start=2):
             try:
                 entry = json.loads(line)
-                controller, trial = entry["controller"], entry["trial"]
-                index = int(trial["index"])
+                controller, trial = str(entry["controller"]), dict(entry["trial"])
+                index, _ = int(trial["index"]), bool(trial["success"])
             except (ValueError, KeyError, TypeError):
-                raise ConfigError(f"{self._flag}: {JOURNAL_FILE} line {number} is damaged; "
-                                  "move the file away to fly every trial again") from None
+                raise ConfigError(f"{self._flag}: {JOURNAL_FILE} line {number} is damaged; delete that line "
+                                  "to fly its trials again") from None
             if controller in self._vehicles and entry.get("vehicle_sha") != self._vehicles[controller]:
                 raise ConfigError(f"{self._flag}: its {controller} trials were flown with another vehicle or gain "
-                                  "set; sweep into another directory")
+                                  f"set (--vehicle, --gains); {self._remedy}")
             self._done.setdefault(controller, {})[index] = trial
         self._file.seek(len(whole))
         self._file.truncate()
 
+    @property
+    def _remedy(self) -> str:
+        return f"pass --out DIR for this sweep, or move {self.path} away to fly every trial again"
+
+    def _start(self) -> None:
+        self._file.seek(0)
+        self._file.truncate()
+        self._write(self._identity)
+        self._sync()
+        try:  # the journal's name in its directory, against a power cut
+            fd = os.open(self.path.parent, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        except OSError as exc:
+            raise self._cannot_write(exc) from None
+
     def _not_a_journal(self) -> ConfigError:
         return ConfigError(f"{self._flag}: {JOURNAL_FILE} there is not an aerograsp sweep journal; "
-                           "sweep into another directory")
+                           "pass --out DIR for this sweep")
+
+    def _cannot_write(self, exc: OSError) -> ConfigError:
+        return ConfigError(f"{self._flag}: cannot write {JOURNAL_FILE} ({exc.strerror or exc}); the trials "
+                           "already in it are kept: run the same command again")
 
     def _write(self, entry: dict) -> None:
-        self._file.write(json.dumps(entry, default=to_json_safe).encode() + b"\n")
+        try:
+            self._file.write(json.dumps(entry, default=to_json_safe).encode() + b"\n")
+        except OSError as exc:
+            raise self._cannot_write(exc) from None
+
+    def _sync(self) -> None:
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except OSError as exc:
+            raise self._cannot_write(exc) from None
 
     def done(self, controller: str) -> dict[int, dict]:
         """The trials of ``controller`` already flown, by index."""
@@ -298,11 +346,11 @@ class SweepJournal:
     def append(self, controller: str, records: Sequence[dict]) -> None:
         for record in records:
             self._write({"controller": controller, "vehicle_sha": self._vehicles[controller], "trial": record})
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        self._sync()
 
     def close(self) -> None:
-        self._file.close()
+        with contextlib.suppress(OSError):  # a write that failed said so when it failed
+            self._file.close()
 
 
 # --- engines -------------------------------------------------------------------------------------
@@ -386,6 +434,12 @@ class DaskEngine:
             worker, version = next(iter(other.items()))
             raise ConfigError(f"--dask = {address!r}: worker {worker} runs aerograsp {version}, this is {__version__}; "
                               "every worker must run the same version")
+        codes = self._client.run(flight_code_sha)
+        edited = {worker: code for worker, code in codes.items() if code != flight_code_sha()}
+        if edited:
+            worker, code = next(iter(edited.items()))
+            raise ConfigError(f"--dask = {address!r}: worker {worker} flies other code (flight code {code}, this "
+                              f"computer's {flight_code_sha()}); every worker must run the same copy of aerograsp")
 
     def run(self, plan: SweepPlan, controller: str, work: Sequence[Sequence[int]]) -> Iterator[list[dict]]:
         from dask.distributed import as_completed

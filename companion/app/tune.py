@@ -39,7 +39,6 @@ import numpy as np
 from companion.config import VehicleConfig, scaled_gains, with_changes
 from companion.core.metrics import DOF_KEYS
 from companion.errors import ConfigError, field_error
-from companion.runtime.flightlog import dumps_json_safe
 
 from .gains import GainSet, gains_file_text
 from .report import LAW, closed_by

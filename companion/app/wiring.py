@@ -238,8 +238,10 @@ def _read_status(path) -> dict | None:
     if not isinstance(report, dict):
         return None
     lag_s, at_s = report.get("max_lag_s"), report.get("max_lag_world_t_s")
-    if not (isinstance(lag_s, (int, float)) and math.isfinite(lag_s)) \
-            or not (at_s is None or isinstance(at_s, (int, float))):
+    def number(value) -> bool:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+    if not number(lag_s) or not (at_s is None or number(at_s)):
         return None
     return report
 

@@ -115,7 +115,9 @@ def test_ctrl_c_stops_a_sweep_at_once_with_its_workers(tmp_path):
     assert not (tmp_path / "sweep" / "sweep.json").exists()
     header, *landed = (tmp_path / "sweep" / "trials.jsonl").read_text().splitlines()  # what finished is kept
     assert json.loads(header)["seed"] == 11
-    assert all(json.loads(line)["trial"]["index"] < 40 for line in landed)
+    for line in landed:  # whole trials only, each the one its index names
+        trial = json.loads(line)["trial"]
+        assert trial["seed"] == trial_seed(11, trial["index"]) and isinstance(trial["success"], bool)
 
 
 def _group_alive(pgid: int) -> bool:

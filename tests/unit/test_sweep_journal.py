@@ -95,14 +95,31 @@ def test_a_larger_sweep_or_another_controller_flies_only_what_is_new(tmp_path):
 
 
 @pytest.mark.parametrize("changes, differs", [
-    ({"seed": 8}, "differs in seed"),
-    ({"truth": "nominal"}, "differs in truth"),
-    ({"mission": dataclasses.replace(HOVER, description="another hover")}, "differs in mission_sha"),
+    ({"seed": 8}, "differs in seed (7 there, 8 here)"),
+    ({"truth": "nominal"}, "differs in truth ('randomized' there, 'nominal' here)"),
+    ({"mission": dataclasses.replace(HOVER, description="another hover")}, "differs in mission_sha ("),
 ])
 def test_a_directory_of_another_sweep_is_refused_naming_what_differs(tmp_path, changes, differs):
     _sweep(tmp_path, _plan(trials=2), ScriptedEngine())
-    with pytest.raises(ConfigError, match=f"flown for another sweep \\(it {differs}\\)"):
+    with pytest.raises(ConfigError, match="flown for another sweep") as refused:
         SweepJournal(tmp_path, _plan(trials=2, **changes))
+    assert differs in str(refused.value) and "pass --out DIR for this sweep" in str(refused.value)
+
+
+def test_the_same_mission_read_from_another_path_is_the_same_sweep(tmp_path):
+    _sweep(tmp_path, _plan(trials=2), ScriptedEngine())
+    elsewhere = dataclasses.replace(HOVER, source="../tests/data/hover.toml")
+    engine = ScriptedEngine()
+    _sweep(tmp_path, _plan(trials=2, mission=elsewhere), engine)
+    assert engine.flown == []
+
+
+def test_a_journal_with_no_trial_yet_starts_anew_for_another_sweep(tmp_path):
+    with pytest.raises(KeyboardInterrupt):  # Ctrl-C before the first chunk landed
+        _sweep(tmp_path, _plan(trials=2), ScriptedEngine(stop_after=0))
+    engine = ScriptedEngine()
+    _sweep(tmp_path, _plan(trials=2, seed=8), engine)
+    assert len(engine.flown) == 4 and json.loads((tmp_path / JOURNAL_FILE).read_text().splitlines()[0])["seed"] == 8
 
 
 def test_trials_flown_by_other_flight_code_are_refused(tmp_path, monkeypatch):
@@ -133,7 +150,7 @@ def test_a_line_cut_short_by_a_crash_is_flown_again_and_damage_elsewhere_is_refu
     assert path.read_bytes().endswith(b"\n") and len(path.read_bytes().splitlines()) == 5  # the header and 4 trials
     lines = path.read_bytes().splitlines(keepends=True)
     path.write_bytes(b"".join(lines[:2] + [b"{not json\n"] + lines[3:]))
-    with pytest.raises(ConfigError, match=f"{JOURNAL_FILE} line 3 is damaged"):
+    with pytest.raises(ConfigError, match=f"{JOURNAL_FILE} line 3 is damaged; delete that line"):
         SweepJournal(tmp_path, _plan(trials=4, controllers=("adaptive",)))
 
 

@@ -228,11 +228,11 @@ def test_an_evaluation_of_the_base_gains_cut_short_is_queued_again(tmp_path):
 
 
 def test_a_second_search_in_the_same_directory_is_refused(tmp_path):
-    with directory_lock("--out", tmp_path, "tune"):
-        with pytest.raises(ConfigError, match="another aerograsp tune is working there"):
-            with directory_lock("--out", tmp_path, "tune"):
+    with directory_lock("--out", tmp_path):
+        with pytest.raises(ConfigError, match="another aerograsp sweep or tune is working there"):
+            with directory_lock("--out", tmp_path):
                 pass
-    with directory_lock("--out", tmp_path, "tune"):  # released with the first
+    with directory_lock("--out", tmp_path):  # released with the first
         pass
 
 
