@@ -89,12 +89,17 @@ def shipped_dir(folder: str) -> Path:
     return checkout if checkout.is_dir() else Path(sys.prefix) / "share" / "aerograsp" / folder
 
 
+def directory_named(flag: str | None, directory: Path) -> str:
+    """How a message names ``directory``: by the option that gave it, or as the default it is (``flag`` None)."""
+    return f"{flag} = {str(directory)!r}" if flag else f"the directory {str(directory)!r}"
+
+
 @contextlib.contextmanager
 def directory_lock(flag: str | None, directory: Path):
     """Hold ``directory`` (named by ``flag``; None: a default one) for this process while a sweep
     or a search works in it: a second one there is refused (the lock goes with the process,
     however it ends)."""
-    where = f"{flag} = {str(directory)!r}" if flag else f"the directory {str(directory)!r}"
+    where = directory_named(flag, directory)
     try:
         lock = open(Path(directory) / LOCK_FILE, "a")
     except OSError as exc:

@@ -52,6 +52,7 @@ from typing import Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from companion.app.outputs import directory_named
 from companion.config import VehicleConfig
 from companion.core.flight_core import OutcomeKind
 from companion.core.metrics import DOF_KEYS
@@ -230,12 +231,13 @@ def flight_code_sha() -> str:
     return digest.hexdigest()[:16]
 
 
-def _is_journal_header(line: str) -> bool:
+def _journal_header(line: str) -> dict | None:
+    """The first line of a journal as the sweep it names; None for a line that is no such header."""
     try:
         header = json.loads(line)
     except ValueError:
-        return False
-    return isinstance(header, dict) and header.get("format") == JOURNAL_FORMAT
+        return None
+    return header if isinstance(header, dict) and header.get("format") == JOURNAL_FORMAT else None
 
 
 class SweepJournal:
@@ -246,7 +248,7 @@ class SweepJournal:
     def __init__(self, directory: Path, plan: SweepPlan, flag: str | None = "--out"):
         """``flag``: the option that named ``directory`` (None: the default one), for messages."""
         self.path = Path(directory) / JOURNAL_FILE
-        self._flag = f"{flag} = {str(directory)!r}" if flag else f"the sweep directory {str(directory)!r}"
+        self._flag = directory_named(flag, directory)
         # the mission by what it says, not by the path it was read from
         mission = dataclasses.replace(plan.mission, source="")
         self._identity = {"format": JOURNAL_FORMAT, "mission": plan.mission.id, "mission_sha": contents_sha(mission),
@@ -271,14 +273,11 @@ class SweepJournal:
         header_start = json.dumps({"format": JOURNAL_FORMAT})[:-1].encode()
         if not lines and not (header_start.startswith(data) or data.startswith(header_start)):
             raise self._not_a_journal()
-        if len(lines) <= 1 and (not lines or _is_journal_header(lines[0])):  # no trial yet: start anew
+        header = _journal_header(lines[0]) if lines else None
+        if len(lines) <= 1 and (not lines or header is not None):  # no trial yet: start anew
             self._start()
             return
-        try:
-            header = json.loads(lines[0])
-        except ValueError:
-            header = None
-        if not isinstance(header, dict) or header.get("format") != JOURNAL_FORMAT:
+        if header is None:
             raise self._not_a_journal()
         changed = [f"{k} ({header.get(k)!r} there, {self._identity[k]!r} here)"
                    for k in self._identity if header.get(k) != self._identity[k]]

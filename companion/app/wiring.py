@@ -10,7 +10,6 @@ import contextlib
 import functools
 import json
 import logging
-import math
 import os
 import sys
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ import numpy as np
 
 from companion.config import SiteConfig, VehicleConfig
 from companion.errors import ConfigError
+from companion.validation import finite_float
 from companion.runtime.session import Ports
 
 
@@ -233,15 +233,12 @@ def _read_status(path) -> dict | None:
     flight's summary never fails on it)."""
     try:
         report = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    if not isinstance(report, dict):
-        return None
-    lag_s, at_s = report.get("max_lag_s"), report.get("max_lag_world_t_s")
-    def number(value) -> bool:
-        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-    if not number(lag_s) or not (at_s is None or number(at_s)):
+        if not isinstance(report, dict):
+            return None
+        finite_float("max_lag_s", report.get("max_lag_s"))
+        if report.get("max_lag_world_t_s") is not None:
+            finite_float("max_lag_world_t_s", report["max_lag_world_t_s"])
+    except (OSError, ValueError):  # a ConfigError from finite_float is a ValueError too
         return None
     return report
 
