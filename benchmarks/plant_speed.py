@@ -3,8 +3,10 @@
     python benchmarks/plant_speed.py [--repeats N] [--big-batch N]
 
 Cases: hovering in the air (rotors at the hover thrust, wind and gusts on), resting on the floor
-(four feet in contact), and the band pressing an object (contact, gripper event model and the
-grasp: the band-contact geometry runs every step). The default vehicle config, 1 kHz physics.
+(four feet in contact), the band pressing an object (contact, gripper event model and the
+grasp: the band-contact geometry runs every step), and the same with each trial of the batch its
+own sweep trial (``sim.trials``: true vehicle, draught, gusts, the object's place and mass).
+The default vehicle config, 1 kHz physics.
 Each figure is the best of ``--repeats`` timed runs: the machine is shared, and interference
 only ever slows a run down. Aims: ≥ 20 000 steps/s for one trial,
 ≥ 1 000 000 trial-steps/s for a batch of 1000 (2-core machine).
@@ -24,6 +26,7 @@ from companion.model import ModelParams, UamModel
 from companion.types import JointMode
 from sim.gripper import SceneObject
 from sim.plant import Plant, Scene
+from sim.trials import draw_trial, trial_config, trial_scene
 
 BATCH = 1000
 CFG = load_vehicle()
@@ -40,8 +43,18 @@ def _plant(case: str, batch_shape: tuple[int, ...]) -> Plant:
         plant.set_rotor_thrust_cmd(np.full(shape, HOVER_N))
     elif case == "ground":
         plant = Plant(CFG, Scene(), seed=1, batch_shape=batch_shape)
-    else:  # the band on the object
+    elif case == "contact":  # the band on the object
         plant = Plant(CFG, Scene(objects=(OBJECT,)), seed=1, batch_shape=batch_shape)
+        plant.set_joint_goal(JointMode.POSITION, np.broadcast_to([0.0, math.pi / 2], batch_shape + (2,)))
+    else:  # the band on the object, every trial its own
+        scene = Scene(objects=(OBJECT,))
+        conds = [draw_trial(CFG, scene, seed) for seed in range(max(1, math.prod(batch_shape)))]
+        cfgs, scenes = [trial_config(CFG, c) for c in conds], [trial_scene(scene, c) for c in conds]
+        truths = [c.truth for c in conds]
+        if batch_shape:
+            plant = Plant(cfgs, scenes, seed=np.arange(len(conds)), batch_shape=batch_shape, truth=truths)
+        else:
+            plant = Plant(cfgs[0], scenes[0], seed=0, truth=truths[0])
         plant.set_joint_goal(JointMode.POSITION, np.broadcast_to([0.0, math.pi / 2], batch_shape + (2,)))
     plant.step(2)
     return plant
@@ -88,7 +101,8 @@ def main() -> None:
     args = parser.parse_args()
     sizes = [(), (BATCH,)] + ([(args.big_batch,)] if args.big_batch else [])
     print(f"{'case':<22} " + " ".join(f"{('1 trial' if not s else f'batch {s[0]}'):>16}" for s in sizes))
-    for case, label in (("hover", "hovering, wind on"), ("ground", "resting on the floor"), ("contact", "band on the object")):
+    for case, label in (("hover", "hovering, wind on"), ("ground", "resting on the floor"), ("contact", "band on the object"),
+                        ("trials", "... each its own trial")):
         figures = []
         for shape in sizes:
             steps = 2000 if not shape else max(20, 200000 // shape[0])

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Sequence
 
 import numpy as np
 
@@ -83,24 +84,31 @@ class ModelParams:
     g_m_s2: float = GRAVITY_M_S2
 
     def __post_init__(self) -> None:
+        # a figure is a float, or an array over a batch whose trials differ (``across``)
         for f in fields(self):
             name = f"model.{f.name}"
             value = getattr(self, f.name)
-            if isinstance(value, (tuple, list, np.ndarray)):
+            if isinstance(value, (tuple, list)) or (isinstance(value, np.ndarray) and f.type != "float"):
                 if len(value) != 3:
                     raise field_error(name, value, "must have exactly 3 elements")
                 lo = -10.0 if f.name == "shoulder_offset_m" else 0.0
-                checked = tuple(finite_float(f"{name}[{i}]", v, lo, 10.0) for i, v in enumerate(value))
+                checked = tuple(_figure(f"{name}[{i}]", v, lo, 10.0) for i, v in enumerate(value))
             else:
                 lo = -1.0 if f.name == "payload_offset_m" else 0.0
-                checked = finite_float(name, value, lo, 1e3)
+                checked = _figure(name, value, lo, 1e3)
             object.__setattr__(self, f.name, checked)
-        if self.shoulder_offset_m[1] != 0.0:
+        if np.any(np.asarray(self.shoulder_offset_m[1]) != 0.0):
             raise field_error("model.shoulder_offset_m[1]", self.shoulder_offset_m[1],
                               "must be 0: the arm moves in the body x–z plane")
         for name in ("base_mass_kg", "link1_length_m", "link2_length_m"):
-            if getattr(self, name) <= 0.0:
+            if np.any(np.asarray(getattr(self, name)) <= 0.0):
                 raise field_error(f"model.{name}", getattr(self, name), "must be > 0")
+
+    @classmethod
+    def across(cls, trials: Sequence["ModelParams"], shape: tuple[int, ...]) -> "ModelParams":
+        """The parameters of a batch whose trials differ (one entry per trial of the flattened
+        batch): each figure stays a float where all trials share it (see ``per_trial``)."""
+        return cls(**{f.name: per_trial([getattr(p, f.name) for p in trials], shape) for f in fields(cls)})
 
     @classmethod
     def from_vehicle(cls, cfg: VehicleConfig, with_payload: bool) -> "ModelParams":
@@ -121,6 +129,29 @@ class ModelParams:
     @property
     def total_mass_kg(self) -> float:
         return self.base_mass_kg + self.link1_mass_kg + self.link2_mass_kg + self.payload_mass_kg
+
+
+def _figure(name: str, value, lo: float, hi: float):
+    """A checked figure: a float, or an array over a batch with every entry finite within [lo, hi]."""
+    if isinstance(value, np.ndarray) and value.ndim:
+        bad = ~(np.isfinite(value) & (value >= lo) & (value <= hi))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            finite_float(f"{name} (trial {k})", float(value.flat[k]), lo, hi)
+        return value
+    return finite_float(name, value, lo, hi)
+
+
+def per_trial(values: Sequence, shape: tuple[int, ...]):
+    """One figure of every trial of a batch (floats, or tuples of them, one per trial of the
+    flattened ``shape``) as one value: the float itself when all trials share it, so that a batch
+    of one vehicle computes exactly as before, else an array of the batch shape; tuples entrywise."""
+    first = values[0]
+    if isinstance(first, tuple):
+        return tuple(per_trial([v[k] for v in values], shape) for k in range(len(first)))
+    if all(v == first for v in values):
+        return first
+    return np.asarray(values, dtype=float).reshape(shape)
 
 
 def _primitive_args(p: ModelParams, payload_mass_kg, payload_inertia_kgm2) -> tuple:
@@ -279,8 +310,8 @@ class UamModel:
         q1 = _rot_y(chi[..., Chi.ALPHA1])
         q12 = _rot_y(chi[..., Chi.ALPHA1] + chi[..., Chi.ALPHA2])
         p = self.params
-        shoulder = np.array([p.shoulder_offset_m[0], 0.0, p.shoulder_offset_m[2]])
-        elbow = shoulder + p.link1_length_m * q1[..., :, 2] * -1.0
+        shoulder = _shoulder_in_base(p)
+        elbow = shoulder + np.asarray(p.link1_length_m)[..., None] * q1[..., :, 2] * -1.0
         return chi, rot, shoulder, elbow, q1, q12
 
     def _point_in_base(self, chi, body: str, point_body_m):
@@ -321,7 +352,7 @@ class UamModel:
     def tip_pose(self, chi) -> tuple[np.ndarray, np.ndarray]:
         """(tip_enu_m (..., 3), R_enu_band (..., 3, 3)): the band centre at the tip of link 2 and the band frame."""
         chi, rot, _, elbow, _, q12 = self._link_geometry(chi)
-        tip_body = elbow - self.params.link2_length_m * q12[..., :, 2]
+        tip_body = elbow - np.asarray(self.params.link2_length_m)[..., None] * q12[..., :, 2]
         tip = chi[..., Chi.POS] + np.einsum("...ij,...j->...i", rot, tip_body)
         return tip, rot @ q12 @ _LINK2_FROM_BAND
 
@@ -335,18 +366,23 @@ class UamModel:
         down = np.array([0.0, 0.0, -1.0])  # each link points down its own −z
 
         def fixed(v: np.ndarray) -> np.ndarray:
-            return np.broadcast_to(v, shape + v.shape) if shape else v
+            return np.broadcast_to(v, shape + v.shape[-1:]) if shape else v
 
         return (("world", "base", chi[..., Chi.POS], euler_zyx_to_quat(chi[..., Chi.RPY])),
-                ("base", "link1", fixed(np.array([p.shoulder_offset_m[0], 0.0, p.shoulder_offset_m[2]])),
-                 _quat_y(chi[..., Chi.ALPHA1])),
-                ("link1", "link2", fixed(p.link1_length_m * down), _quat_y(chi[..., Chi.ALPHA2])),
-                ("link2", "band", fixed(p.link2_length_m * down), fixed(_Q_LINK2_FROM_BAND)))
+                ("base", "link1", fixed(_shoulder_in_base(p)), _quat_y(chi[..., Chi.ALPHA1])),
+                ("link1", "link2", fixed(np.asarray(p.link1_length_m)[..., None] * down), _quat_y(chi[..., Chi.ALPHA2])),
+                ("link2", "band", fixed(np.asarray(p.link2_length_m)[..., None] * down), fixed(_Q_LINK2_FROM_BAND)))
 
     @property
     def payload_in_link2_m(self) -> tuple[float, float, float]:
         """A held payload's centre in link 2's frame."""
         return (0.0, 0.0, -(self.params.link2_length_m + self.params.payload_offset_m))
+
+
+def _shoulder_in_base(p: ModelParams) -> np.ndarray:
+    """The shoulder in the base frame, (3,) or (..., 3) when the trials of a batch differ."""
+    sx, sz = p.shoulder_offset_m[0], p.shoulder_offset_m[2]
+    return _stack((sx, 0.0, sz), np.broadcast_shapes(np.shape(sx), np.shape(sz)))
 
 
 def _quat_y(angle: np.ndarray) -> np.ndarray:

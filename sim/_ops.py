@@ -72,7 +72,8 @@ class ArrayOps:
 
     @staticmethod
     def full(value, shape):
-        return np.full(shape, float(value))
+        """``value`` (a float, or an array over the batch) as a new array of the batch shape."""
+        return np.full(shape, value, dtype=float)
 
     @staticmethod
     def components(value, shape, width: int) -> list:

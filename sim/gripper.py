@@ -205,7 +205,8 @@ def _feasible_interval(start, rate, v_min, v_max, half_length_m):
     return np.maximum(lo, -half_length_m), np.minimum(hi, half_length_m)
 
 
-def band_contact(band_centre_enu_m, R_enu_band, band_vel_enu_m_s, obj: SceneObject, cfg: GripperConfig) -> BandContact:
+def band_contact(band_centre_enu_m, R_enu_band, band_vel_enu_m_s, obj: SceneObject, cfg: GripperConfig,
+                 object_centre_enu_m=None) -> BandContact:
     """Compressive contact of ``obj`` on the band face.
 
     Band frame (columns of ``R_enu_band``): x the band's long axis, y across it, z the outward
@@ -214,12 +215,15 @@ def band_contact(band_centre_enu_m, R_enu_band, band_vel_enu_m_s, obj: SceneObje
     clipped to the rectangle; where it is pushed through the face, the depth of its deepest point
     is the penetration δ, and the middle of the pushed-through part is the contact point (ASM).
     ``F_n = max(0, k·δ + c·δ̇)``, δ̇ from the band centre's velocity along its normal (the object
-    is at rest). Band edges do not collide (ASM). Leading batch dimensions on the band pose.
+    is at rest). Band edges do not collide (ASM). Leading batch dimensions on the band pose;
+    ``object_centre_enu_m`` (..., 3), where the trials of a batch have the object elsewhere,
+    replaces ``obj.centre_enu_m``.
     """
     centre = np.asarray(band_centre_enu_m, dtype=float)
     rot = np.asarray(R_enu_band, dtype=float)
     rot_t = np.swapaxes(rot, -1, -2)
-    c = (rot_t @ (np.asarray(obj.centre_enu_m) - centre)[..., None])[..., 0]  # object centre, band frame
+    object_centre = obj.centre_enu_m if object_centre_enu_m is None else object_centre_enu_m
+    c = (rot_t @ (np.asarray(object_centre) - centre)[..., None])[..., 0]  # object centre, band frame
     a = rot_t @ obj.axis_enu  # object axis, band frame
     half_length_m, radius_m = 0.5 * obj.length_m, obj.radius_m
 

@@ -73,8 +73,9 @@ Events (``events``: (t_s, kind, detail), detail["trial"] = the index in a batch)
 ``broke_away``, ``released``, ``rearmed``), ``payload_attached``, ``payload_released``,
 ``payload_landed``, ``object_toppled``, ``liftoff``, ``touchdown``.
 
-Batches: ``batch_shape`` steps that many independent trials at once; they share the config and
-scene, each has its own state and random stream. ``seed`` is one integer (trial k of the
+Batches: ``batch_shape`` steps that many independent trials at once, each with its own state and
+random stream; they share the config and the scene, or each has its own true vehicle, draught,
+gusts and objects' places and masses (``Plant``). ``seed`` is one integer (trial k of the
 flattened batch uses ``seed + k``) or an integer array of the batch shape. A single trial
 (``batch_shape=()``) runs on Python floats and ``math`` for speed; a batch on numpy arrays —
 one code path written for both.
@@ -85,14 +86,15 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
 from companion import _uam_dynamics as gen
 from companion.config import VehicleConfig, with_changes
-from companion.errors import InputRejected, field_error
+from companion.errors import ConfigError, InputRejected, field_error
 from companion.frames import euler_zyx_to_quat, euler_zyx_to_rotmat
-from companion.model import ModelParams, UamModel
+from companion.model import ModelParams, UamModel, per_trial
 from companion.types import Chi, JointMode, ObjectPose
 from companion.validation import finite_float, finite_vector, require_finite_array
 
@@ -168,18 +170,25 @@ def _finite(name: str, value, shape: tuple[int, ...], width: int):
 
 
 class Plant:
-    """The true vehicle (see the module docstring); ``step`` advances every trial by dt."""
+    """The true vehicle (see the module docstring); ``step`` advances every trial by dt.
 
-    def __init__(self, cfg: VehicleConfig, scene: Scene, seed=0, batch_shape: tuple[int, ...] = (),
-                 truth: TruthVehicle | None = None):
-        self.truth = truth if truth is not None else nominal_truth(cfg)
-        true = self.truth.vehicle
-        # the true physical figures; every other section (simulator, gripper, joints) is ``cfg``'s
-        cfg = with_changes(cfg, body=true.body, link1=true.link1, link2=true.link2)
-        self.cfg = cfg
-        self.scene = scene
+    ``cfg``, ``scene`` and ``truth`` are each one for every trial, or, for a batch, a sequence of
+    one per trial of the flattened batch: trials may differ in their true vehicle, in the draught
+    and gusts (``sim.wind``'s ``steady_n`` and ``gust_std_n``) and in where each object lies and
+    what it weighs; everything else they share (``ConfigError`` otherwise).
+    """
+
+    def __init__(self, cfg: VehicleConfig | Sequence[VehicleConfig], scene: Scene | Sequence[Scene], seed=0,
+                 batch_shape: tuple[int, ...] = (), truth: TruthVehicle | Sequence[TruthVehicle] | None = None):
         self.batch_shape = tuple(int(n) for n in batch_shape)
         shape = self.batch_shape
+        cfgs, scenes, truths = _trial_inputs(cfg, scene, truth, shape)
+        self.truths = tuple(truths)
+        true = truths[0].vehicle
+        # the true physical figures; every other section (simulator, gripper, joints) is ``cfg``'s
+        cfg = with_changes(cfgs[0], body=true.body, link1=true.link1, link2=true.link2)
+        self.cfg = cfg
+        self.scene = scene
         self._ops = ArrayOps if shape else FloatOps
         ops = self._ops
         self.dt_s = 1.0 / cfg.sim.physics_rate_hz
@@ -187,7 +196,10 @@ class Plant:
         self.events: list[tuple[float, str, dict]] = []
         self._cache: dict[str, object] = {}
 
-        self._params = ModelParams.from_vehicle(cfg, with_payload=False)
+        trials = [_trial_figures(c, t, s, self.dt_s) for c, t, s in zip(cfgs, truths, scenes)]
+        fig = {key: per_trial([f[key] for f in trials], shape) for key in trials[0] if key != "params"}
+        params = [f["params"] for f in trials]
+        self._params = params[0] if len(params) == 1 else ModelParams.across(params, shape)
         self._held_mass_kg = np.zeros(shape)
         self._held_inertia_kgm2 = np.zeros(shape + (3,))
         self._held_object = np.full(shape, -1)
@@ -195,30 +207,25 @@ class Plant:
         self._held_length_m = np.zeros(shape)
         self._set_model()
 
-        # rotors, placed from the true COM
-        rot = cfg.rotors
-        truth = self.truth
-        half_span = rot.arm_length_m / math.sqrt(2.0)
-        cx, cy, cz = truth.com_offset_m
-        self._rotor_xy_m = tuple((half_span * ux - cx, half_span * uy - cy) for ux, uy in zip(ROTOR_X_UNITS, ROTOR_Y_UNITS))
-        self._lag_gains = tuple(1.0 - math.exp(-self.dt_s / tc) if tc > 0.0 else 1.0 for tc in truth.rotor_time_constant_s)
-        self.rotor_thrust_max_n = tuple(rot.thrust_max_n * k for k in truth.rotor_thrust_scale)
-        self._feet_m = tuple((fx - cx, fy - cy, fz - cz) for fx, fy, fz in FOOT_POSITIONS_BODY_M)
+        # rotors, placed from the true COM; each figure a float, or an array where trials differ
+        self._rotor_xy_m = fig["rotor_xy_m"]
+        self._lag_gains = fig["lag_gains"]
+        self.rotor_thrust_max_n = fig["rotor_thrust_max_n"]
+        self._feet_m = fig["feet_m"]
+        self._com_offset_m = fig["com_offset_m"]
         aero = cfg.sim.aero
         self._aero_on = aero.enabled and cfg.sim.disturbances_enabled
         self._ground_effect = self._aero_on and aero.ground_effect
-        self._rotor_plane_z_m = aero.rotor_plane_height_m - cz
-        self._rotor_reach_m = max(math.hypot(rx, ry) for rx, ry in self._rotor_xy_m) + abs(self._rotor_plane_z_m)
-        # the rotors' x-span, front and rear, from the true COM (where the arm's geometry is taken)
-        self._wake_bands_m = ((half_span - cx - aero.prop_radius_m, half_span - cx + aero.prop_radius_m),
-                              (-half_span - cx - aero.prop_radius_m, -half_span - cx + aero.prop_radius_m))
+        self._rotor_plane_z_m = fig["rotor_plane_z_m"]
+        self._rotor_reach_m = fig["rotor_reach_m"]
+        self._wake_bands_m = fig["wake_bands_m"]
         disc_area_m2 = math.pi * aero.prop_radius_m ** 2
         # κ·Cd·q per square metre facing the wake, per newton of total thrust (q = f/A of each rotor, f = Σf/4)
         self._downwash_pa_per_n = aero.downwash_exposure * aero.drag_coefficient / (4.0 * disc_area_m2)
-        self._stand_tops = tuple((obj.support_height_m, obj.centre_enu_m[0], obj.centre_enu_m[1])
-                                 for obj in scene.objects if obj.support == "stand")
-        self._servo_compliance_rad_per_nm = truth.servo_compliance_rad_per_nm
-        self._servo_half_backlash_rad = 0.5 * truth.servo_backlash_rad
+        self._stand_tops = fig["stand_tops"]
+        self._servo_compliance_rad_per_nm = fig["servo_compliance_rad_per_nm"]
+        self._servo_half_backlash_rad = fig["servo_half_backlash_rad"]
+        self._servo_flex = bool(np.any(self._servo_compliance_rad_per_nm) or np.any(self._servo_half_backlash_rad))
 
         # ground: the vehicle's totals shared by the feet
         n_feet = len(self._feet_m)
@@ -228,24 +235,25 @@ class Plant:
         self._anchors = None  # (x, y) per foot while any foot touches
 
         # state
-        x0, y0, z0 = scene.start_pos_enu_m
-        a1, a2 = scene.start_alpha_rad
+        start = scenes[0]  # trials share where the vehicle starts
+        x0, y0, z0 = start.start_pos_enu_m
+        a1, a2 = start.start_alpha_rad
         weight_n = self._params.total_mass_kg * self._params.g_m_s2
         foot_z = self._feet_m[0][2]
         rest_z = -foot_z - weight_n / cfg.sim.ground_stiffness_n_m
         airborne = z0 > -foot_z
-        chi0 = (x0, y0, z0 if airborne else rest_z, 0.0, 0.0, scene.start_yaw_rad, a1, a2)
+        chi0 = (x0, y0, ops.where(airborne, z0, rest_z), 0.0, 0.0, start.start_yaw_rad, a1, a2)
         self._q = [ops.full(v, shape) for v in chi0]
         self._dq = [ops.full(0.0, shape) for _ in range(8)]
         self._dd = [ops.full(0.0, shape) for _ in range(8)]
-        hover = [min(weight_n / 4.0, f_max) if airborne else 0.0 for f_max in self.rotor_thrust_max_n]
+        hover = [ops.where(airborne, ops.minimum(weight_n / 4.0, f_max), 0.0) for f_max in self.rotor_thrust_max_n]
         self._thrust = [ops.full(f, shape) for f in hover]
         self._thrust_cmd = [ops.full(f, shape) for f in hover]
         self._joint_mode = JointMode.POSITION
         self._joint_goal = [ops.full(a1, shape), ops.full(a2, shape)]
         self._joint_current = [ops.full(0.0, shape), ops.full(0.0, shape)]
         self._joint_motor_nm = [ops.full(0.0, shape), ops.full(0.0, shape)]
-        self._on_ground = np.full(shape, not airborne) if shape else not airborne
+        self._on_ground = np.full(shape, np.logical_not(airborne)) if shape else not airborne
 
         # wind, per trial
         wind = cfg.sim.wind
@@ -256,15 +264,23 @@ class Plant:
         self._rngs = [np.random.default_rng(int(s)) for s in np.ravel(seeds)]
         self._noise_block = None
         self._noise_index = RANDOM_BLOCK
+        self._steady_wind_n = fig["steady_wind_n"]
+        gust_std_n = fig["gust_std_n"]
         self._gust_a = math.exp(-self.dt_s / wind.gust_time_constant_s)
-        self._gust_b = wind.gust_std_n * math.sqrt(1.0 - self._gust_a ** 2)
+        self._gust_b = gust_std_n * math.sqrt(1.0 - self._gust_a ** 2)
         self._gust = [ops.full(0.0, shape) for _ in range(3)]
         if self._wind_on:
             first = self._noise()
-            self._gust = [wind.gust_std_n * n for n in first]
+            self._gust = [gust_std_n * n for n in first]
 
         # objects, gripper, spool
-        self._objects = scene.objects
+        self._objects = scenes[0].objects  # their kinds and sizes; centres and masses per trial:
+        self._object_centres_enu_m = fig["object_centres_enu_m"]
+        self._object_centre_arrays = [self._vector(c) for c in self._object_centres_enu_m]
+        self._object_masses_kg = fig["object_masses_kg"]
+        self._object_inertias_kgm2 = [self._vector(i) for i in fig["object_inertias_kgm2"]]
+        self._trial_objects = [objs[0] if len(objs) == 1 else np.array(objs, dtype=object).reshape(shape)
+                               for objs in zip(*(s.objects for s in scenes))]
         self._present = [np.ones(shape, dtype=bool) for _ in self._objects]
         self._falling: list[dict] = []
         self.landed_enu_m = np.full(shape + (3,), np.nan)
@@ -362,7 +378,7 @@ class Plant:
             n = self._noise()
             gx, gy, gz = self._gust
             self._gust = [ga * gx + gb * n[0], ga * gy + gb * n[1], ga * gz + gb * n[2]]
-            steady = cfg.sim.wind.steady_n
+            steady = self._steady_wind_n
             fwx, fwy, fwz = steady[0] + gx, steady[1] + gy, steady[2] + gz
 
         # ground contact at the feet
@@ -594,7 +610,7 @@ class Plant:
         """Where each servo's output shaft (its encoder) is: the link plus the flex of the horn and
         bracket under the last step's motor torque, plus half the backlash taken up in the torque's
         direction (a smooth sign, ``BACKLASH_TORQUE_NM`` wide). Both lie outside the servo's loop."""
-        if not (self._servo_compliance_rad_per_nm or self._servo_half_backlash_rad):
+        if not self._servo_flex:
             return link_angles
         return tuple(alpha + self._servo_compliance_rad_per_nm * motor
                      + self._servo_half_backlash_rad * ops.tanh(motor / BACKLASH_TORQUE_NM)
@@ -647,7 +663,7 @@ class Plant:
         reach = 0.5 * self.cfg.gripper.band_length_m + NEAR_MARGIN_M
         near = []
         for i, obj in enumerate(self._objects):
-            d2 = sum((t - c) ** 2 for t, c in zip(tip, obj.centre_enu_m))
+            d2 = sum((t - c) ** 2 for t, c in zip(tip, self._object_centres_enu_m[i]))
             r = math.hypot(0.5 * obj.length_m, obj.radius_m) + reach
             inside = d2 < r * r
             if np.any(inside & self._present[i]) if self.batch_shape else (inside and bool(self._present[i])):
@@ -745,7 +761,7 @@ class Plant:
         """The band's contact with the near objects still present (per trial, the one pressing hardest)."""
         best, best_index = None, None
         for i in near:
-            c = band_contact(tip, r_band, tip_vel, self._objects[i], self.cfg.gripper)
+            c = band_contact(tip, r_band, tip_vel, self._objects[i], self.cfg.gripper, self._object_centre_arrays[i])
             present = self._present[i]
             c = _masked(c, present)
             if best is None:
@@ -770,7 +786,8 @@ class Plant:
             mine = in_contact & (self._contact_object == i)
             if not np.any(mine):
                 continue
-            limit = np.vectorize(obj.tipping_force_n)(np.where(mine, height, obj.centre_enu_m[2]))
+            heights = np.where(mine, height, obj.centre_enu_m[2])
+            limit = np.vectorize(SceneObject.tipping_force_n, otypes=[float])(self._trial_objects[i], heights)
             toppled = mine & (horizontal > limit) & ~self._toppled[i]
             if np.any(toppled):
                 self._toppled[i] = self._toppled[i] | toppled
@@ -798,11 +815,11 @@ class Plant:
                 continue
             self._present[i] = self._present[i] & ~mine
             self._held_object = np.where(mine, i, self._held_object)
-            self._held_mass_kg = np.where(mine, obj.mass_kg, self._held_mass_kg)
-            self._held_inertia_kgm2 = np.where(mine[..., None], cylinder_inertia_link2_kgm2(obj), self._held_inertia_kgm2)
+            self._held_mass_kg = np.where(mine, self._object_masses_kg[i], self._held_mass_kg)
+            self._held_inertia_kgm2 = np.where(mine[..., None], self._object_inertias_kgm2[i], self._held_inertia_kgm2)
             self._held_diameter_m = np.where(mine, 2.0 * obj.radius_m, self._held_diameter_m)
             self._held_length_m = np.where(mine, obj.length_m, self._held_length_m)
-            self._record("payload_attached", mine, {"object": i, "mass_kg": obj.mass_kg})
+            self._record("payload_attached", mine, {"object": i, "mass_kg": self._object_masses_kg[i]})
         self._set_model()
         momentum = np.einsum("...ij,...j->...i", m_before, dchi)
         captured = np.linalg.solve(self.model.mass_matrix(chi), momentum[..., None])[..., 0]
@@ -810,7 +827,7 @@ class Plant:
 
     def _let_go(self, mask, chi, dchi) -> None:
         """The payload leaves the tip with the tip's velocity and falls to the floor."""
-        point = (0.0, 0.0, -(self._params.link2_length_m + self._params.payload_offset_m))
+        point = self._vector((0.0, 0.0, -(self._params.link2_length_m + self._params.payload_offset_m)))
         pos = self.model.point_position(chi, "link2", point)
         vel = np.einsum("...ij,...j->...i", self.model.point_jacobian(chi, "link2", point), dchi)
         for i, obj in enumerate(self._objects):
@@ -873,6 +890,13 @@ class Plant:
             out[..., k] = c
         return out
 
+    def _vector(self, components) -> np.ndarray:
+        """A vector of per-trial figures (floats, or arrays where trials differ): (n,) when every
+        trial shares it, else (..., n)."""
+        if all(np.ndim(c) == 0 for c in components):
+            return np.array(components, dtype=float)
+        return self._columns(components)
+
     def _matrix(self, axes) -> np.ndarray:
         """(..., 3, 3) with the three axes as columns."""
         if not self.batch_shape:
@@ -929,11 +953,11 @@ class Plant:
     def frame_centre_enu_m(self) -> np.ndarray:
         """Where the airframe's centre (the rotors' centre, where a lab puts the mocap rigid body's
         pivot [ASM]) is: the base COM moved by the truth's COM offset."""
-        offset = self.truth.com_offset_m
-        if not any(offset):
+        offset = self._com_offset_m
+        if not any(np.any(v) for v in offset):
             return self.pos_enu_m
         rot = euler_zyx_to_rotmat(self._columns(self._q[Chi.RPY]))
-        return self.pos_enu_m - np.einsum("...ij,j->...i", rot, np.asarray(offset))
+        return self.pos_enu_m - np.einsum("...ij,...j->...i", rot, self._vector(offset))
 
     @property
     def servo_angle_rad(self) -> np.ndarray:
@@ -975,6 +999,93 @@ class Plant:
     def objects_present(self) -> np.ndarray:
         """(n_objects, ...) whether each scene object is still in the world, per trial."""
         return np.array(self._present)
+
+
+def _trial_inputs(cfg, scene, truth, shape: tuple[int, ...]):
+    """``cfg``, ``scene`` and ``truth`` as lists of equal length: one entry shared by every trial,
+    or one per trial of the flattened batch; checked to differ only where trials may."""
+    count = math.prod(shape)
+
+    def listed(name: str, value, kind: type) -> list:
+        if value is None or isinstance(value, kind):
+            return [value]
+        items = list(value)
+        if not shape or len(items) != count:
+            raise ConfigError(f"{name}: {len(items)} entries given: must be one {kind.__name__} or, "
+                              f"for a batch, one per trial ({count})")
+        for i, item in enumerate(items):
+            if not isinstance(item, kind):
+                raise field_error(f"{name}[{i}]", item, f"must be a {kind.__name__}")
+        return items
+
+    cfgs, scenes, truths = listed("cfg", cfg, VehicleConfig), listed("scene", scene, Scene), listed("truth", truth, TruthVehicle)
+    length = max(len(cfgs), len(scenes), len(truths))
+    cfgs, scenes, truths = (items * length if len(items) == 1 else items for items in (cfgs, scenes, truths))
+    truths = [t if t is not None else nominal_truth(c) for t, c in zip(truths, cfgs)]
+    first_cfg, first_scene = cfgs[0], scenes[0]
+    shared = _shared_settings(first_cfg)
+    for i, c in enumerate(cfgs):
+        if c is first_cfg:
+            continue
+        for name, value in _shared_settings(c).items():
+            if value != shared[name]:
+                raise ConfigError(f"cfg[{i}].{name} differs from cfg[0]'s: the trials of a batch may differ only "
+                                  "in sim.wind.steady_n and sim.wind.gust_std_n (and their true vehicles)")
+    for i, s in enumerate(scenes):
+        if s is first_scene:
+            continue
+        if len(s.objects) == len(first_scene.objects):
+            placed = tuple(dataclasses.replace(o, centre_enu_m=f.centre_enu_m, mass_kg=f.mass_kg)
+                           for o, f in zip(s.objects, first_scene.objects))
+            if dataclasses.replace(s, objects=placed) == first_scene:
+                continue
+        raise ConfigError(f"scene[{i}]: differs from scene[0] in more than its objects' centres and masses: "
+                          "the trials of a batch share the start and the objects' kinds and sizes")
+    return cfgs, scenes, truths
+
+
+def _shared_settings(cfg: VehicleConfig) -> dict:
+    """The settings the plant reads that every trial of a batch must share (the physical sections
+    come from the truth, and the sensors' settings are not the plant's)."""
+    sim = cfg.sim
+    return {"sim.physics_rate_hz": sim.physics_rate_hz, "sim.disturbances_enabled": sim.disturbances_enabled,
+            "sim.aero": sim.aero, "sim.ground_stiffness_n_m": sim.ground_stiffness_n_m,
+            "sim.ground_damping_n_s_m": sim.ground_damping_n_s_m, "sim.ground_friction": sim.ground_friction,
+            "sim.wind.gust_time_constant_s": sim.wind.gust_time_constant_s, "rotors": cfg.rotors,
+            "joints": cfg.joints, "gripper": cfg.gripper, "payload.offset_m": cfg.payload.offset_m}
+
+
+def _trial_figures(cfg: VehicleConfig, truth: TruthVehicle, scene: Scene, dt_s: float) -> dict:
+    """The figures of one trial that the plant keeps (floats, and tuples of them)."""
+    true = truth.vehicle
+    rot, aero = cfg.rotors, cfg.sim.aero
+    half_span = rot.arm_length_m / math.sqrt(2.0)
+    cx, cy, cz = truth.com_offset_m
+    rotor_xy_m = tuple((half_span * ux - cx, half_span * uy - cy) for ux, uy in zip(ROTOR_X_UNITS, ROTOR_Y_UNITS))
+    rotor_plane_z_m = aero.rotor_plane_height_m - cz
+    return {
+        "params": ModelParams.from_vehicle(with_changes(cfg, body=true.body, link1=true.link1, link2=true.link2),
+                                           with_payload=False),
+        "rotor_xy_m": rotor_xy_m,
+        "lag_gains": tuple(1.0 - math.exp(-dt_s / tc) if tc > 0.0 else 1.0 for tc in truth.rotor_time_constant_s),
+        "rotor_thrust_max_n": tuple(rot.thrust_max_n * k for k in truth.rotor_thrust_scale),
+        "feet_m": tuple((fx - cx, fy - cy, fz - cz) for fx, fy, fz in FOOT_POSITIONS_BODY_M),
+        "com_offset_m": truth.com_offset_m,
+        "rotor_plane_z_m": rotor_plane_z_m,
+        "rotor_reach_m": max(math.hypot(rx, ry) for rx, ry in rotor_xy_m) + abs(rotor_plane_z_m),
+        # the rotors' x-span, front and rear, from the true COM (where the arm's geometry is taken)
+        "wake_bands_m": ((half_span - cx - aero.prop_radius_m, half_span - cx + aero.prop_radius_m),
+                         (-half_span - cx - aero.prop_radius_m, -half_span - cx + aero.prop_radius_m)),
+        "stand_tops": tuple((obj.support_height_m, obj.centre_enu_m[0], obj.centre_enu_m[1])
+                            for obj in scene.objects if obj.support == "stand"),
+        "servo_compliance_rad_per_nm": truth.servo_compliance_rad_per_nm,
+        "servo_half_backlash_rad": 0.5 * truth.servo_backlash_rad,
+        "steady_wind_n": cfg.sim.wind.steady_n,
+        "gust_std_n": cfg.sim.wind.gust_std_n,
+        "object_centres_enu_m": tuple(obj.centre_enu_m for obj in scene.objects),
+        "object_masses_kg": tuple(obj.mass_kg for obj in scene.objects),
+        "object_inertias_kgm2": tuple(cylinder_inertia_link2_kgm2(obj) for obj in scene.objects),
+    }
 
 
 def _cheeseman_bennett(ops, radius_m, height_m):

@@ -116,14 +116,20 @@ def trial_scene(scene: Scene, cond: TrialConditions) -> Scene:
     return dataclasses.replace(scene, objects=tuple(objects))
 
 
+def trial_config(cfg: VehicleConfig, cond: TrialConditions) -> VehicleConfig:
+    """The simulator's settings of the trial: its mocap latency, draught and gusts (``cfg`` the
+    nominal vehicle the companion flies with)."""
+    sim = cfg.sim
+    return with_changes(cfg, sim=with_changes(sim, mocap=with_changes(sim.mocap, latency_s=cond.mocap_latency_s),
+                                              wind=with_changes(sim.wind, steady_n=cond.draught_n,
+                                                                gust_std_n=cond.gust_std_n)))
+
+
 def trial_world(cfg: VehicleConfig, scene: Scene, cond: TrialConditions) -> SimWorld:
     """The simulated world of one trial (``cfg`` the nominal vehicle the companion flies with)."""
-    sim = cfg.sim
-    world_sim = with_changes(sim, mocap=with_changes(sim.mocap, latency_s=cond.mocap_latency_s),
-                             wind=with_changes(sim.wind, steady_n=cond.draught_n, gust_std_n=cond.gust_std_n))
-    world = SimWorld(with_changes(cfg, sim=world_sim), trial_scene(scene, cond), seed=cond.seed, truth=cond.truth)
+    world = SimWorld(trial_config(cfg, cond), trial_scene(scene, cond), seed=cond.seed, truth=cond.truth)
     world.dropouts_after_arming_s = cond.dropouts_s
     return world
 
 
-__all__ = ["TrialConditions", "draw_trial", "trial_scene", "trial_world"]
+__all__ = ["TrialConditions", "draw_trial", "trial_config", "trial_scene", "trial_world"]

@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from companion.config import load_vehicle, with_changes
-from companion.errors import InputRejected
+from companion.errors import ConfigError, InputRejected
 from companion.types import Chi, JointMode
 from sim.gripper import BandState, SceneObject
 from sim.plant import FOOT_POSITIONS_BODY_M, ROTOR_YAW_SIGN, Plant, Scene
+from sim.truth import randomized_truth
 
 CFG = load_vehicle()
 CALM = with_changes(CFG, sim=with_changes(CFG.sim, disturbances_enabled=False))
@@ -324,6 +326,87 @@ def test_batch_grasp_matches_single_trial_per_trial():
     assert attached == [(0,)]
     m = batch.model.mass_matrix(batch.chi)
     assert m[0, 0, 0] - m[1, 0, 0] == pytest.approx(OBJECT.mass_kg)
+
+
+def _trials_that_differ(scene: Scene):
+    """Three trials as a sweep draws them: their own true vehicle, draught, gusts, and the object
+    moved and weighing its own; the third one's lies beyond the band's reach."""
+    draws = [((0.0, 0.0), 0.2, 0.0, 0.0), ((0.03, 0.02), 0.35, 0.4, 0.2), ((0.0, 0.09), 0.15, 0.2, 0.3)]
+    cfgs, scenes = [], []
+    for (dx, dy), mass_kg, steady_n, gust_n in draws:
+        wind = with_changes(CFG.sim.wind, steady_n=(steady_n, -0.5 * steady_n, 0.0), gust_std_n=gust_n)
+        cfgs.append(with_changes(CFG, sim=with_changes(CFG.sim, wind=wind)))
+        moved = tuple(dataclasses.replace(o, centre_enu_m=(o.centre_enu_m[0] + dx, o.centre_enu_m[1] + dy, o.centre_enu_m[2]),
+                                          mass_kg=mass_kg) for o in scene.objects)
+        scenes.append(dataclasses.replace(scene, objects=moved))
+    return cfgs, scenes, [randomized_truth(CFG, seed) for seed in (1, 2, 3)], np.array([5, 6, 7])
+
+
+def _each_trial_flies_as_its_own_plant(scene: Scene, drive) -> list[list[str]]:
+    cfgs, scenes, truths, seeds = _trials_that_differ(scene)
+    batch = Plant(cfgs, scenes, seed=seeds, batch_shape=(3,), truth=truths)
+    drive(batch, truths)
+    kinds_per_trial = []
+    for k, (c, s, t) in enumerate(zip(cfgs, scenes, truths)):
+        single = Plant(c, s, seed=int(seeds[k]), truth=t)
+        drive(single, [t])
+        assert np.abs(batch.chi[k] - single.chi).max() < 1e-12
+        assert np.abs(batch.dchi[k] - single.dchi).max() < 1e-12
+        assert [(t_s, kind) for t_s, kind, d in batch.events if d["trial"] == (k,)] == \
+            [(t_s, kind) for t_s, kind, _ in single.events]
+        kinds_per_trial.append([kind for _, kind, _ in single.events])
+    return kinds_per_trial
+
+
+def _weights_n(plant: Plant, truths, share: float) -> np.ndarray:
+    """Each rotor's thrust command: ``share`` of each trial's true weight, a quarter per rotor."""
+    weights = np.array([share * t.total_mass_kg * 9.80665 / 4.0 for t in truths])
+    return np.repeat(weights[:, None], 4, 1) if plant.batch_shape else np.full(4, weights[0])
+
+
+def test_a_batch_of_different_trials_grasps_and_releases_as_each_trial_alone():
+    """Per-trial truths, winds and objects in one batch: each trial's grasp, release and landing
+    happen at the ticks of the same trial flown alone, its state within the last bits."""
+    def drive(plant: Plant, truths) -> None:
+        grasp(plant, 250)
+        plant.set_rotor_thrust_cmd(_weights_n(plant, truths, 0.6))  # wind and ground effect on a lightened vehicle
+        plant.step(200)
+        plant.set_spool_duty(1.0)
+        plant.step(800)
+        plant.set_spool_duty(0.0)
+        plant.step(100)
+
+    kinds_per_trial = _each_trial_flies_as_its_own_plant(Scene(objects=(OBJECT,)), drive)
+    assert kinds_per_trial[0][:3] == ["triggered", "closed_holding", "payload_attached"]
+    assert "payload_landed" in kinds_per_trial[1]
+    assert kinds_per_trial[2] == []  # its object lies out of reach
+
+
+def test_a_batch_of_different_vehicles_in_gusts_flies_as_each_vehicle_alone():
+    """Equal thrusts summing to each vehicle's weight, open loop: each truth's own COM offset,
+    rotor lags, mass and gusts tip it its own way, and the batch follows every one of them."""
+    finals = []
+
+    def drive(plant: Plant, truths) -> None:
+        plant.set_rotor_thrust_cmd(_weights_n(plant, truths, 1.0))
+        plant.step(1100)  # past one block of pre-drawn gust noise
+        finals.append(plant.chi)
+
+    _each_trial_flies_as_its_own_plant(AIR, drive)
+    batch = finals[0]
+    assert np.ptp(batch[:, Chi.ROLL]) > 0.1  # the trials differ
+
+
+def test_trials_of_a_batch_may_not_differ_in_what_they_share():
+    cfgs, scenes, truths, _ = _trials_that_differ(Scene(objects=(OBJECT,)))
+    with pytest.raises(ConfigError, match="one per trial"):
+        Plant(cfgs[:2], scenes[0], batch_shape=(3,))
+    heavier = with_changes(cfgs[1], gripper=with_changes(cfgs[1].gripper, hold_force_n=2 * cfgs[1].gripper.hold_force_n))
+    with pytest.raises(ConfigError, match=r"cfg\[1\]\.gripper differs"):
+        Plant([cfgs[0], heavier, cfgs[2]], scenes[0], batch_shape=(3,))
+    elsewhere = dataclasses.replace(scenes[2], start_yaw_rad=1.0)
+    with pytest.raises(ConfigError, match=r"scene\[2\]: differs"):
+        Plant(cfgs[0], [scenes[0], scenes[1], elsewhere], batch_shape=(3,))
 
 
 def test_non_finite_commands_are_rejected():
