@@ -12,16 +12,36 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import Sequence
 
 import numpy as np
 
 from companion import frames
 from companion.config import EncoderConfig, ImuSensorConfig, MocapSensorConfig
-from companion.errors import InputRejected
+from companion.errors import ConfigError, InputRejected
+from companion.model import per_trial
 from companion.types import ImuSample, PoseSample
 from companion.validation import require_finite_array
 
 _TIME_EPS_S = 1e-9  # sample instants on a k/rate grid are compared with this tolerance
+
+
+def _per_trial_configs(name: str, cfg, shape: tuple[int, ...]) -> list:
+    """One sensor section for every trial, or one per trial of a batch."""
+    if not isinstance(cfg, (list, tuple)):
+        return [cfg]
+    count = math.prod(shape)
+    if not shape or len(cfg) != count:
+        raise ConfigError(f"{name}: {len(cfg)} entries given: must be one section or, for a batch, one per trial ({count})")
+    return list(cfg)
+
+
+def _per_trial_rngs(rng, shape: tuple[int, ...]) -> list[np.random.Generator]:
+    """One random stream per trial: a single trial's own, or one per trial of a batch."""
+    rngs = [rng] if isinstance(rng, np.random.Generator) else list(rng)
+    if len(rngs) != math.prod(shape):
+        raise ConfigError(f"rng: {len(rngs)} random streams given for a batch of {math.prod(shape)}: one per trial")
+    return rngs
 
 
 class MocapSensor:
@@ -35,26 +55,50 @@ class MocapSensor:
     :meth:`latest` returns the newest visible frame: ``t_s`` is the capture instant,
     ``frame_number`` is k (lost frames leave gaps), ``latency_s`` the configured latency. During a
     dropout no new frame appears; the last one simply ages.
+
+    A batch (``batch_shape``) tracks that many vehicles at once, poses (..., 3) and (..., 4): each
+    trial has its own random stream (``rng``, one per trial) and may have its own settings
+    (``cfg``, one per trial; the frame rate is shared). Its :meth:`latest` is one
+    :class:`PoseSample` of arrays over the batch, ``tracking_valid`` False where a trial has no
+    frame yet (its figures NaN, its frame number −1).
     """
 
-    def __init__(self, cfg: MocapSensorConfig, rng: np.random.Generator, enabled: bool = True):
-        self.cfg = cfg
+    def __init__(self, cfg: MocapSensorConfig | Sequence[MocapSensorConfig], rng: np.random.Generator | Sequence[np.random.Generator],
+                 enabled: bool = True, batch_shape: tuple[int, ...] = ()):
+        self.batch_shape = shape = tuple(int(n) for n in batch_shape)
+        cfgs = _per_trial_configs("mocap cfg", cfg, shape)
+        self.cfg = cfgs[0]
+        if any(c.rate_hz != self.cfg.rate_hz for c in cfgs):
+            raise ConfigError("mocap cfg: the trials of a batch share one frame rate (rate_hz)")
+        self._rngs = _per_trial_rngs(rng, shape)
         self.enabled = enabled
-        self._rng = rng
-        self.period_s = 1.0 / cfg.rate_hz
+        self.latency_s = per_trial([c.latency_s for c in cfgs], shape)
+        self._pos_noise_m = per_trial([c.pos_noise_m for c in cfgs], shape)
+        self._att_noise_rad = per_trial([c.att_noise_rad for c in cfgs], shape)
+        self._dropout_prob = per_trial([c.dropout_prob for c in cfgs], shape)
+        self.period_s = 1.0 / self.cfg.rate_hz
         self._next_frame = 0
         self._previous: tuple[float, np.ndarray, np.ndarray] | None = None
         self._in_flight: deque[PoseSample] = deque()
         self._latest: PoseSample | None = None
-        self._forced: list[tuple[float, float]] = []
+        if shape:
+            self._latest = PoseSample(t_s=np.full(shape, np.nan), pos_enu_m=np.full(shape + (3,), np.nan),
+                                      q_wxyz=np.full(shape + (4,), np.nan), tracking_valid=np.zeros(shape, dtype=bool),
+                                      latency_s=np.full(shape, 0.0 if not enabled else self.latency_s),
+                                      frame_number=np.full(shape, -1))
+        self._forced: list[tuple] = []
         self.frames_captured = 0
-        self.frames_lost = 0
+        self.frames_lost = np.zeros(shape, dtype=int) if shape else 0
 
-    def force_dropout(self, t0_s: float, t1_s: float) -> None:
-        """Lose every frame captured in [t0_s, t1_s)."""
-        if not (math.isfinite(t0_s) and math.isfinite(t1_s) and t0_s <= t1_s):
+    def force_dropout(self, t0_s, t1_s) -> None:
+        """Lose every frame captured in [t0_s, t1_s): floats, or arrays over a batch (a trial
+        without this window has NaN for both)."""
+        t0, t1 = np.asarray(t0_s, dtype=float), np.asarray(t1_s, dtype=float)
+        none = np.isnan(t0) & np.isnan(t1)
+        if not np.all(none | (np.isfinite(t0) & np.isfinite(t1) & (t0 <= t1))):
             raise InputRejected(f"force_dropout t1_s = {t1_s!r}: must be finite and ≥ t0_s = {t0_s!r}")
-        self._forced.append((float(t0_s), float(t1_s)))
+        self._forced.append((float(t0), float(t1)) if not self.batch_shape else
+                            (np.broadcast_to(t0, self.batch_shape), np.broadcast_to(t1, self.batch_shape)))
 
     @property
     def next_capture_s(self) -> float:
@@ -66,7 +110,11 @@ class MocapSensor:
         q = frames.quat_normalize(require_finite_array("q_wxyz", q_wxyz))
         if not self.enabled:
             self._in_flight.clear()
-            self._latest = PoseSample(t_s=t_s, pos_enu_m=pos, q_wxyz=q, frame_number=self._next_frame)
+            self._latest = PoseSample(t_s=t_s if not self.batch_shape else np.full(self.batch_shape, t_s), pos_enu_m=pos,
+                                      q_wxyz=q, tracking_valid=True if not self.batch_shape else np.ones(self.batch_shape, bool),
+                                      latency_s=self._latest.latency_s if self.batch_shape else 0.0,
+                                      frame_number=self._next_frame if not self.batch_shape
+                                      else np.full(self.batch_shape, self._next_frame))
             self._next_frame += 1
             return
         if self._previous is None:
@@ -80,35 +128,68 @@ class MocapSensor:
             self._capture(t_frame, pos_prev + w * (pos - pos_prev), self._nlerp(q_prev, q, w))
             self._next_frame += 1
         self._previous = (t_s, pos, q)
-        # Keep the queue short even if nobody reads: drop frames a newer visible one supersedes.
-        while len(self._in_flight) >= 2 and self._in_flight[1].t_s + self._in_flight[1].latency_s <= t_s + _TIME_EPS_S:
-            self._in_flight.popleft()
+        # Keep the queue short even if nobody reads: a frame every trial sees is taken in now.
+        self._take_visible(t_s)
 
     @staticmethod
     def _nlerp(q0: np.ndarray, q1: np.ndarray, w: float) -> np.ndarray:
-        q1 = q1 if np.dot(q0, q1) >= 0.0 else -q1
+        if q1.ndim == 1:
+            q1 = q1 if np.dot(q0, q1) >= 0.0 else -q1
+        else:
+            q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) >= 0.0, q1, -q1)
         return frames.quat_normalize((1.0 - w) * q0 + w * q1)
 
     def _capture(self, t_frame_s: float, pos: np.ndarray, q: np.ndarray) -> None:
-        cfg = self.cfg
         # Draw every frame's randomness, lost or not, so a forced window leaves the rest unchanged.
-        pos_noise = self._rng.normal(0.0, cfg.pos_noise_m, pos.shape)
-        att_noise = self._rng.normal(0.0, cfg.att_noise_rad, q.shape[:-1] + (3,))
-        lost = self._rng.random() < cfg.dropout_prob
-        lost = lost or any(t0 <= t_frame_s + _TIME_EPS_S and t_frame_s + _TIME_EPS_S < t1 for t0, t1 in self._forced)
+        pos_noise, att_noise, lost = self._draw()
+        t = t_frame_s + _TIME_EPS_S
+        for t0, t1 in self._forced:
+            lost = lost | ((t0 <= t) & (t < t1))
         self.frames_captured += 1
-        if lost:
-            self.frames_lost += 1
+        self.frames_lost = self.frames_lost + lost
+        if np.all(lost):
             return
         self._in_flight.append(PoseSample(
             t_s=t_frame_s, pos_enu_m=pos + pos_noise,
             q_wxyz=frames.quat_multiply(q, frames.quat_from_small_rotation(att_noise)),
-            tracking_valid=True, latency_s=cfg.latency_s, frame_number=self._next_frame))
+            tracking_valid=True if not self.batch_shape else ~lost, latency_s=self.latency_s, frame_number=self._next_frame))
+
+    def _draw(self):
+        """One frame's position noise, attitude noise and loss, from each trial's own stream."""
+        if not self.batch_shape:
+            rng = self._rngs[0]
+            return (rng.normal(0.0, self._pos_noise_m, 3), rng.normal(0.0, self._att_noise_rad, 3),
+                    bool(rng.random() < self._dropout_prob))
+        draws = [(rng.normal(0.0, sp, 3), rng.normal(0.0, sa, 3), rng.random() < p) for rng, sp, sa, p in zip(
+            self._rngs, *(np.broadcast_to(v, self.batch_shape).ravel()
+                          for v in (self._pos_noise_m, self._att_noise_rad, self._dropout_prob)))]
+        pos, att, lost = zip(*draws)
+        shape = self.batch_shape
+        return np.reshape(pos, shape + (3,)), np.reshape(att, shape + (3,)), np.reshape(lost, shape)
+
+    def _take_visible(self, t_now_s: float) -> None:
+        """Take in the frames visible at ``t_now_s`` (captured at least ``latency_s`` earlier)."""
+        queue, t = self._in_flight, t_now_s + _TIME_EPS_S
+        if not self.batch_shape:
+            while queue and queue[0].t_s + queue[0].latency_s <= t:
+                self._latest = queue.popleft()
+            return
+        latest = self._latest
+        for frame in queue:  # in capture order: a newer frame a trial sees replaces an older one
+            seen = frame.tracking_valid & (frame.t_s + frame.latency_s <= t)
+            if not np.any(seen):
+                continue
+            latest = PoseSample(
+                t_s=np.where(seen, frame.t_s, latest.t_s), pos_enu_m=np.where(seen[..., None], frame.pos_enu_m, latest.pos_enu_m),
+                q_wxyz=np.where(seen[..., None], frame.q_wxyz, latest.q_wxyz), tracking_valid=latest.tracking_valid | seen,
+                latency_s=latest.latency_s, frame_number=np.where(seen, frame.frame_number, latest.frame_number))
+        self._latest = latest
+        while queue and np.all(queue[0].t_s + queue[0].latency_s <= t):  # every trial has seen it
+            queue.popleft()
 
     def latest(self, t_now_s: float) -> PoseSample | None:
         """The newest frame visible at ``t_now_s`` (captured at least ``latency_s`` earlier)."""
-        while self._in_flight and self._in_flight[0].t_s + self._in_flight[0].latency_s <= t_now_s + _TIME_EPS_S:
-            self._latest = self._in_flight.popleft()
+        self._take_visible(t_now_s)
         return self._latest
 
 
@@ -125,21 +206,32 @@ class ImuSensor:
     aliased to the sample rate. Samples are taken on the grid ``k / rate_hz``: :meth:`sample` may
     be called every physics step; it makes a new sample (stamped with the call time) when a grid
     instant has been reached, and otherwise returns the previous one unchanged.
+
+    A batch (``batch_shape``): rates, forces (..., 3) and thrusts (..., 4) over the batch, one
+    random stream per trial (``rng``) and, per trial, its own ``misalignment_rad`` (..., 3).
     """
 
-    def __init__(self, cfg: ImuSensorConfig, rng: np.random.Generator, enabled: bool = True,
-                 misalignment_rad=(0.0, 0.0, 0.0)):
+    def __init__(self, cfg: ImuSensorConfig, rng: np.random.Generator | Sequence[np.random.Generator], enabled: bool = True,
+                 misalignment_rad=(0.0, 0.0, 0.0), batch_shape: tuple[int, ...] = ()):
         self.cfg = cfg
         self.enabled = enabled
-        self._rng = rng
+        self.batch_shape = shape = tuple(int(n) for n in batch_shape)
+        self._rngs = _per_trial_rngs(rng, shape)
         self.period_s = 1.0 / cfg.rate_hz
-        self.gyro_bias_flu_rad_s = rng.normal(0.0, cfg.gyro_bias_rad_s, 3) if enabled else np.zeros(3)
-        self.accel_bias_flu_m_s2 = rng.normal(0.0, cfg.accel_bias_m_s2, 3) if enabled else np.zeros(3)
+
+        def drawn(draw, off: np.ndarray) -> np.ndarray:
+            """Each trial's draw from its own stream, in the order one trial draws them."""
+            if not enabled:
+                return np.broadcast_to(off, shape + off.shape).copy()
+            return draw(self._rngs[0]) if not shape else np.reshape([draw(r) for r in self._rngs], shape + off.shape)
+
+        self.gyro_bias_flu_rad_s = drawn(lambda r: r.normal(0.0, cfg.gyro_bias_rad_s, 3), np.zeros(3))
+        self.accel_bias_flu_m_s2 = drawn(lambda r: r.normal(0.0, cfg.accel_bias_m_s2, 3), np.zeros(3))
         mount = frames.quat_from_rotation_vector(require_finite_array("misalignment_rad", misalignment_rad))
-        self._body_to_sensor = frames.quat_to_rotmat(mount).T  # a body vector in the sensor's axes
-        directions = rng.normal(size=(2, 4, 3)) if enabled else np.ones((2, 4, 3))
+        self._body_to_sensor = np.swapaxes(frames.quat_to_rotmat(np.broadcast_to(mount, shape + (4,))), -1, -2)
+        directions = drawn(lambda r: r.normal(size=(2, 4, 3)), np.ones((2, 4, 3)))
         self._vibration_axes = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
-        self._rotor_phase_rad = rng.uniform(0.0, 2.0 * math.pi, 4) if enabled else np.zeros(4)
+        self._rotor_phase_rad = drawn(lambda r: r.uniform(0.0, 2.0 * math.pi, 4), np.zeros(4))
         self._last_sample_s: float | None = None
         self._next_sample = 0
         self._latest: ImuSample | None = None
@@ -152,23 +244,36 @@ class ImuSensor:
             self._latest = ImuSample(t_s=t_s, gyro_flu_rad_s=gyro.copy(), accel_flu_m_s2=accel.copy())
             return self._latest
         if self._latest is None or t_s + _TIME_EPS_S >= self._next_sample * self.period_s:
-            cfg, rng = self.cfg, self._rng
             gyro_vib, accel_vib = self._vibration(t_s, rotor_thrust_n)
+            gyro_noise, accel_noise = self._noise()
             self._latest = ImuSample(
                 t_s=t_s,
-                gyro_flu_rad_s=self._body_to_sensor @ gyro + gyro_vib + self.gyro_bias_flu_rad_s
-                + rng.normal(0.0, cfg.gyro_noise_rad_s, gyro.shape),
-                accel_flu_m_s2=self._body_to_sensor @ accel + accel_vib + self.accel_bias_flu_m_s2
-                + rng.normal(0.0, cfg.accel_noise_m_s2, accel.shape))
+                gyro_flu_rad_s=self._to_sensor(gyro) + gyro_vib + self.gyro_bias_flu_rad_s + gyro_noise,
+                accel_flu_m_s2=self._to_sensor(accel) + accel_vib + self.accel_bias_flu_m_s2 + accel_noise)
             self._next_sample = math.floor(t_s / self.period_s + _TIME_EPS_S) + 1
         return self._latest
+
+    def _to_sensor(self, body: np.ndarray) -> np.ndarray:
+        if not self.batch_shape:
+            return self._body_to_sensor @ body
+        return np.einsum("...ij,...j->...i", self._body_to_sensor, np.broadcast_to(body, self.batch_shape + (3,)))
+
+    def _noise(self) -> tuple[np.ndarray, np.ndarray]:
+        """One sample's white noise (gyro, accelerometer), from each trial's own stream."""
+        cfg = self.cfg
+        if not self.batch_shape:
+            rng = self._rngs[0]
+            return rng.normal(0.0, cfg.gyro_noise_rad_s, 3), rng.normal(0.0, cfg.accel_noise_m_s2, 3)
+        draws = [(r.normal(0.0, cfg.gyro_noise_rad_s, 3), r.normal(0.0, cfg.accel_noise_m_s2, 3)) for r in self._rngs]
+        gyro, accel = zip(*draws)
+        return np.reshape(gyro, self.batch_shape + (3,)), np.reshape(accel, self.batch_shape + (3,))
 
     def _vibration(self, t_s: float, rotor_thrust_n) -> tuple[np.ndarray, np.ndarray]:
         """The rotors' shaking averaged over the last sample period: (gyro, accel)."""
         elapsed = self.period_s if self._last_sample_s is None else t_s - self._last_sample_s
         self._last_sample_s = t_s
         if rotor_thrust_n is None:
-            return np.zeros(3), np.zeros(3)
+            return np.zeros(self.batch_shape + (3,)), np.zeros(self.batch_shape + (3,))
         thrust = np.maximum(np.asarray(rotor_thrust_n, dtype=float), 0.0)
         freq_hz = self.cfg.rotor_hz_per_sqrt_n * np.sqrt(thrust)
         self._rotor_phase_rad = (self._rotor_phase_rad + 2.0 * math.pi * freq_hz * elapsed) % (2.0 * math.pi)
@@ -178,9 +283,15 @@ class ImuSensor:
         phase = self._rotor_phase_rad
         mean_wave = (np.sinc(span) * np.sin(phase - math.pi * span)
                      + self.cfg.blade_pass_ratio * np.sinc(2.0 * span) * np.sin(2.0 * (phase - math.pi * span))) * thrust
-        gyro = self.cfg.vibration_gyro_rad_s_per_n * (mean_wave @ self._vibration_axes[0])
-        accel = self.cfg.vibration_accel_m_s2_per_n * (mean_wave @ self._vibration_axes[1])
+        axes = self._vibration_axes
+        gyro = self.cfg.vibration_gyro_rad_s_per_n * _wave_along(mean_wave, axes[..., 0, :, :])
+        accel = self.cfg.vibration_accel_m_s2_per_n * _wave_along(mean_wave, axes[..., 1, :, :])
         return gyro, accel
+
+
+def _wave_along(wave: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """Each rotor's wave (..., 4) along its axis (..., 4, 3), summed over the rotors: (..., 3)."""
+    return wave @ axes if wave.ndim == 1 else (wave[..., None, :] @ axes)[..., 0, :]
 
 
 class JointEncoder:

@@ -155,6 +155,40 @@ def test_mocap_is_deterministic_for_a_seed():
     np.testing.assert_array_equal(np.array([f.q_wxyz for _, f in a]), np.array([f.q_wxyz for _, f in b]))
 
 
+def test_a_batch_of_trackers_sees_each_trial_as_its_own_tracker_would():
+    """Per trial its own stream, latency, noise, loss rate and dropout windows: the batch's
+    newest frame of each trial is the one that trial's own tracker shows, at every step."""
+    cfgs = [with_changes(MOCAP, latency_s=0.005, dropout_prob=0.2), with_changes(MOCAP, latency_s=0.02),
+            with_changes(MOCAP, latency_s=0.012, pos_noise_m=0.002, att_noise_rad=0.0)]
+    windows = [((0.10, 0.20), (np.nan, np.nan)), ((0.05, 0.15), (0.30, 0.33)), ((np.nan, np.nan), (np.nan, np.nan))]
+    batch = MocapSensor(cfgs, [rng(10 + k) for k in range(3)], batch_shape=(3,))
+    singles = [MocapSensor(c, rng(10 + k)) for k, c in enumerate(cfgs)]
+    for j in range(2):
+        batch.force_dropout(np.array([w[j][0] for w in windows]), np.array([w[j][1] for w in windows]))
+    for single, trial_windows in zip(singles, windows):
+        for t0, t1 in trial_windows:
+            if not math.isnan(t0):
+                single.force_dropout(t0, t1)
+    for k in range(400):
+        t = k * PHYSICS_DT_S
+        pos = np.array([[t, 0.0, 1.0], [0.0, -t, 1.0], [0.5 * t, t, 2.0]])
+        q = frames.euler_zyx_to_quat(np.array([[0.1 * t, 0.0, 0.0], [0.0, 0.2, -t], [0.0, 0.0, 3.0]]))
+        batch.record(t, pos, q)
+        frames_now = batch.latest(t)
+        for i, single in enumerate(singles):
+            single.record(t, pos[i], q[i])
+            mine = single.latest(t)
+            if mine is None:
+                assert not frames_now.tracking_valid[i] and frames_now.frame_number[i] == -1
+                continue
+            assert frames_now.tracking_valid[i] and frames_now.frame_number[i] == mine.frame_number
+            assert frames_now.t_s[i] == mine.t_s and frames_now.latency_s[i] == mine.latency_s
+            np.testing.assert_array_equal(frames_now.pos_enu_m[i], mine.pos_enu_m)
+            np.testing.assert_allclose(frames_now.q_wxyz[i], mine.q_wxyz, rtol=0.0, atol=1e-15)
+    assert list(batch.frames_lost) == [s.frames_lost for s in singles]
+    assert singles[0].frames_lost > 12 > singles[2].frames_lost  # its window and its 20 % loss rate
+
+
 # --- IMU --------------------------------------------------------------------------------------
 
 IMU = ImuSensorConfig()
@@ -231,6 +265,24 @@ def test_rotor_vibration_grows_with_thrust_and_is_averaged_over_each_sample():
     assert np.mean(np.sum(accel ** 2, axis=1)) == pytest.approx(power.sum(), rel=0.05)
     still = ImuSensor(QUIET_IMU, rng(3))
     np.testing.assert_array_equal(still.sample(0.0, np.zeros(3), np.zeros(3), np.zeros(4)).accel_flu_m_s2, 0.0)
+
+
+def test_a_batch_of_imus_reads_as_each_trial_alone():
+    """Per trial its own stream (biases, vibration axes and phases, noise) and misalignment."""
+    tilts = [(0.0, 0.0, 0.0), (0.01, -0.02, 0.0), (0.0, 0.0, 0.03)]
+    batch = ImuSensor(IMU, [rng(30 + k) for k in range(3)], misalignment_rad=np.array(tilts), batch_shape=(3,))
+    singles = [ImuSensor(IMU, rng(30 + k), misalignment_rad=tilt) for k, tilt in enumerate(tilts)]
+    for k in range(60):
+        t = k * PHYSICS_DT_S
+        gyro = np.array([[0.1, 0.0, t], [0.0, -t, 0.2], [t, t, 0.0]])
+        accel = np.array([[0.0, 0.0, 9.8], [0.3, 0.0, 9.7], [0.0, -0.2, 9.9]])
+        thrust = np.array([[6.0, 6.5, 7.0, 7.5], [0.0, 0.0, 0.0, 0.0], [8.0, 8.0, 8.0, 8.0]])
+        sample = batch.sample(t, gyro, accel, thrust)
+        for i, single in enumerate(singles):
+            mine = single.sample(t, gyro[i], accel[i], thrust[i])
+            assert sample.t_s == mine.t_s
+            np.testing.assert_allclose(sample.gyro_flu_rad_s[i], mine.gyro_flu_rad_s, rtol=0.0, atol=1e-15)
+            np.testing.assert_allclose(sample.accel_flu_m_s2[i], mine.accel_flu_m_s2, rtol=0.0, atol=1e-14)
 
 
 # --- joint encoder ----------------------------------------------------------------------------
