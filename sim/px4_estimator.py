@@ -36,7 +36,10 @@ one resets position again. Each reset is counted with its jump (``reset_count``,
 ``last_reset_pos_enu_m``, ``last_reset_yaw_rad``), as EKF2 publishes its reset deltas, so that the
 position controller can move its setpoint with the estimate rather than fly the jump.
 
-One trial (no batch dimension), on Python floats where it runs per sample.
+A batch (``batch_shape``) estimates that many vehicles at once from IMU samples of arrays over
+the batch (all trials sample at the same instants) and from vision poses that reach some of its
+trials at a time (:meth:`Px4Estimator.vision`'s ``trials``); each trial's decisions (its first
+pose, a reset after a gap) are its own, as masks.
 """
 
 from __future__ import annotations
@@ -126,7 +129,8 @@ class AngularVelocityFilter:
 class Px4Estimator:
     """EKF2's outputs from IMU samples and vision poses (see the module docstring)."""
 
-    def __init__(self, imu_rate_hz: float):
+    def __init__(self, imu_rate_hz: float, batch_shape: tuple[int, ...] = ()):
+        self.batch_shape = tuple(int(n) for n in batch_shape)
         self._imu_period_s = 1.0 / imu_rate_hz
         self._gyro = AngularVelocityFilter(imu_rate_hz)
         w = EV_POS_BANDWIDTH_RAD_S
@@ -138,23 +142,24 @@ class Px4Estimator:
         self.reset()
 
     def reset(self) -> None:
+        shape = self.batch_shape
         self._gyro.reset()
         self.t_s = math.nan  # time of the newest IMU sample
         self.initialised = False  # tilt aligned from a first IMU sample
-        self.vision_aligned = False  # a vision pose has set position and yaw
-        self._pos = np.zeros(3)
-        self._vel = np.zeros(3)
-        self._q = np.array([1.0, 0.0, 0.0, 0.0])
-        self._gyro_bias = np.zeros(3)
-        self._accel_bias = np.zeros(3)
+        self.vision_aligned = np.zeros(shape, dtype=bool) if shape else False  # a vision pose has set position and yaw
+        self._pos = np.zeros(shape + (3,))
+        self._vel = np.zeros(shape + (3,))
+        self._q = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), shape + (4,)).copy()
+        self._gyro_bias = np.zeros(shape + (3,))
+        self._accel_bias = np.zeros(shape + (3,))
         # corrections made so far (position, body rotation vector): the buffer's entries carry theirs
-        self._corrected_pos = np.zeros(3)
-        self._corrected_rot = np.zeros(3)
+        self._corrected_pos = np.zeros(shape + (3,))
+        self._corrected_rot = np.zeros(shape + (3,))
         self._history: deque[tuple] = deque()
-        self._last_fusion_s = -math.inf
-        self.reset_count = 0
-        self.last_reset_pos_enu_m = np.zeros(3)
-        self.last_reset_yaw_rad = 0.0
+        self._last_fusion_s = np.full(shape, -math.inf) if shape else -math.inf
+        self.reset_count = np.zeros(shape, dtype=int) if shape else 0
+        self.last_reset_pos_enu_m = np.zeros(shape + (3,))
+        self.last_reset_yaw_rad = np.zeros(shape) if shape else 0.0
 
     # --- outputs -----------------------------------------------------------------------------
 
@@ -171,16 +176,17 @@ class Px4Estimator:
         return self._q.copy()
 
     @property
-    def yaw_rad(self) -> float:
-        return float(frames.quat_to_euler_zyx(self._q)[2])
+    def yaw_rad(self):
+        yaw = frames.quat_to_euler_zyx(self._q)[..., 2]
+        return float(yaw) if not self.batch_shape else yaw
 
     @property
     def rates_flu_rad_s(self) -> np.ndarray:
-        return np.array(self._gyro.rates)
+        return self._components(self._gyro.rates)
 
     @property
     def angular_accel_flu_rad_s2(self) -> np.ndarray:
-        return np.array(self._gyro.angular_accel)
+        return self._components(self._gyro.angular_accel)
 
     @property
     def gyro_bias_flu_rad_s(self) -> np.ndarray:
@@ -193,7 +199,7 @@ class Px4Estimator:
     # --- inputs ------------------------------------------------------------------------------
 
     def imu(self, sample: ImuSample) -> None:
-        """Propagate to ``sample.t_s`` with one IMU sample."""
+        """Propagate to ``sample.t_s`` with one IMU sample (arrays over the batch)."""
         accel = np.asarray(sample.accel_flu_m_s2, dtype=float)
         gyro = np.asarray(sample.gyro_flu_rad_s, dtype=float)
         if not self.initialised:
@@ -204,75 +210,109 @@ class Px4Estimator:
             if dt <= 0.0:
                 return  # the same sample again (the sensor holds its last one between grid instants)
         self.t_s = sample.t_s
+        aligned = self.vision_aligned
         omega = gyro - self._gyro_bias
-        if not self.vision_aligned:
-            omega = omega + self._level(accel, dt)
+        if not np.all(aligned):
+            omega = self._put(~np.asarray(aligned) if self.batch_shape else True, omega + self._level(accel, dt), omega)
         q = frames.quat_normalize(frames.quat_multiply(self._q, frames.quat_from_small_rotation(omega * dt)))
         self._q = q
-        if self.vision_aligned:  # before it, EKF2 holds a constant position, at rest
-            accel_enu = frames.quat_to_rotmat(q) @ (accel - self._accel_bias) - GRAVITY_M_S2 * _E3
+        if np.any(aligned):  # before it, EKF2 holds a constant position, at rest
+            accel_enu = self._rotate_to_world(q, accel - self._accel_bias) - GRAVITY_M_S2 * _E3
             vel = self._vel + accel_enu * dt
-            self._pos = self._pos + 0.5 * (self._vel + vel) * dt
-            self._vel = vel
-        self._gyro.update(dt, omega.tolist())
+            self._pos = self._put(aligned, self._pos + 0.5 * (self._vel + vel) * dt, self._pos)
+            self._vel = self._put(aligned, vel, self._vel)
+        self._gyro.update(dt, omega.tolist() if not self.batch_shape else [omega[..., k] for k in range(3)])
         history = self._history
         history.append((sample.t_s, self._pos, self._vel, q, self._corrected_pos, self._corrected_rot))
         while history[0][0] < sample.t_s - HISTORY_S:
             history.popleft()
 
-    def vision(self, pose: PoseSample, arrival_t_s: float, delay_s: float) -> None:
+    def vision(self, pose: PoseSample, arrival_t_s: float, delay_s: float, trials=None) -> None:
         """Fuse a vision pose that arrived at ``arrival_t_s``, taken as measured ``delay_s``
-        (``EKF2_EV_DELAY``) before that."""
+        (``EKF2_EV_DELAY``) before that. A batch's pose is arrays over the batch and ``trials``
+        the mask of the trials it reached (all when None)."""
         if not self.initialised:
             return  # EKF2 fuses nothing before its IMU alignment
+        shape = self.batch_shape
+        reached = (np.ones(shape, dtype=bool) if trials is None else np.asarray(trials, dtype=bool)) if shape else True
         pos_meas = np.asarray(pose.pos_enu_m, dtype=float)
         q_meas = frames.quat_normalize(np.asarray(pose.q_wxyz, dtype=float))
-        if not self.vision_aligned:
-            self._reset_position(pos_meas)
-            self._reset_yaw(q_meas)
-            self.vision_aligned = True
-            self._last_fusion_s = arrival_t_s
-            return
+        aligned = self.vision_aligned
+        first = reached & ~np.asarray(aligned) if shape else not aligned
+        if np.any(first):
+            self._reset_position(pos_meas, first)
+            self._reset_yaw(q_meas, first)
+            self.vision_aligned = aligned | first if shape else True
+            self._last_fusion_s = self._put(first, arrival_t_s, self._last_fusion_s)
         since = arrival_t_s - self._last_fusion_s
-        if since > EKF2_NOAID_TOUT_S:  # EV fusion restarts: position reset to the measurement
-            self._reset_position(pos_meas)
-            self._last_fusion_s = arrival_t_s
+        later = reached & np.asarray(aligned) if shape else (aligned and not first)
+        restart = later & (since > EKF2_NOAID_TOUT_S)  # EV fusion restarts: position reset to the measurement
+        if np.any(restart):
+            self._reset_position(pos_meas, restart)
+        fuse = later & ~restart if shape else (later and not restart)
+        self._last_fusion_s = self._put(later, arrival_t_s, self._last_fusion_s)
+        if not np.any(fuse):
             return
-        self._last_fusion_s = arrival_t_s
         pos_then, q_then = self._state_at(arrival_t_s - delay_s)
-        dt = min(since, FUSION_DT_MAX_S)
+        dt = np.minimum(since, FUSION_DT_MAX_S) if shape else min(since, FUSION_DT_MAX_S)
+        dt_v = dt[..., None] if shape else dt
 
         innovation = pos_meas - pos_then
         rot = frames.quat_to_rotmat(self._q)
-        self._correct_position(self._k_pos * dt * innovation)
-        self._vel = self._vel + self._k_vel * dt * innovation
-        self._accel_bias = np.clip(self._accel_bias - self._k_accel_bias * dt * (rot.T @ innovation),
-                                   -EKF2_ABL_LIM_M_S2, EKF2_ABL_LIM_M_S2)
+        self._correct_position(self._put(fuse, self._k_pos * dt_v * innovation, 0.0))
+        self._vel = self._put(fuse, self._vel + self._k_vel * dt_v * innovation, self._vel)
+        body_innovation = rot.T @ innovation if not shape else np.einsum("...ji,...j->...i", rot, innovation)
+        self._accel_bias = self._put(fuse, np.clip(self._accel_bias - self._k_accel_bias * dt_v * body_innovation,
+                                                   -EKF2_ABL_LIM_M_S2, EKF2_ABL_LIM_M_S2), self._accel_bias)
 
         turn = frames.rotation_vector(frames.quat_multiply(frames.quat_conjugate(q_then), q_meas))
-        self._rotate(self._k_att * dt * turn)
-        self._gyro_bias = np.clip(self._gyro_bias - self._k_gyro_bias * dt * turn,
-                                  -EKF2_GYR_B_LIM_RAD_S, EKF2_GYR_B_LIM_RAD_S)
+        self._rotate(self._put(fuse, self._k_att * dt_v * turn, 0.0))
+        self._gyro_bias = self._put(fuse, np.clip(self._gyro_bias - self._k_gyro_bias * dt_v * turn,
+                                                  -EKF2_GYR_B_LIM_RAD_S, EKF2_GYR_B_LIM_RAD_S), self._gyro_bias)
 
     # --- internals ---------------------------------------------------------------------------
 
+    def _put(self, mask, new, old):
+        """``new`` where ``mask`` (a trial's flag, or per trial of a batch), else ``old``."""
+        if not self.batch_shape:
+            return new if mask else old
+        mask = np.asarray(mask)
+        return np.where(mask.reshape(mask.shape + (1,) * (np.ndim(new) - mask.ndim)), new, old)
+
+    def _components(self, values: list) -> np.ndarray:
+        return np.array(values) if not self.batch_shape else frames.stack_components(self.batch_shape, *values)
+
+    def _rotate_to_world(self, q: np.ndarray, body: np.ndarray) -> np.ndarray:
+        rot = frames.quat_to_rotmat(q)
+        return rot @ body if not self.batch_shape else np.einsum("...ij,...j->...i", rot, body)
+
     def _align_tilt(self, accel: np.ndarray) -> None:
         """Roll and pitch of a body at rest whose accelerometer reads ``accel`` (yaw 0, unknown)."""
-        fx, fy, fz = accel.tolist()
-        roll, pitch = math.atan2(fy, fz), math.atan2(-fx, math.hypot(fy, fz))
-        self._q = frames.euler_zyx_to_quat(np.array([roll, pitch, 0.0]))
+        if not self.batch_shape:
+            fx, fy, fz = accel.tolist()
+            roll, pitch = math.atan2(fy, fz), math.atan2(-fx, math.hypot(fy, fz))
+            self._q = frames.euler_zyx_to_quat(np.array([roll, pitch, 0.0]))
+        else:
+            fx, fy, fz = accel[..., 0], accel[..., 1], accel[..., 2]
+            roll, pitch = np.arctan2(fy, fz), np.arctan2(-fx, np.hypot(fy, fz))
+            self._q = frames.euler_zyx_to_quat(np.stack([roll, pitch, np.zeros_like(roll)], axis=-1))
         self.initialised = True
 
     def _level(self, accel: np.ndarray, dt: float) -> np.ndarray:
         """The accelerometer's pull on the attitude before vision: the body rate that turns the
-        estimated gravity direction toward the measured one (and its integral into the gyro bias)."""
-        norm = float(np.linalg.norm(accel))
-        if norm < 1e-6:
+        estimated gravity direction toward the measured one (and its integral into the gyro bias;
+        a batch's, in the trials not yet aligned by vision)."""
+        shape = self.batch_shape
+        norm = float(np.linalg.norm(accel)) if not shape else np.linalg.norm(accel, axis=-1, keepdims=True)
+        if not shape and norm < 1e-6:
             return np.zeros(3)
-        up_body = frames.quat_to_rotmat(self._q)[2]  # world up seen in the body: Rᵀ e3
-        error = np.cross(accel / norm, up_body)
-        self._gyro_bias = np.clip(self._gyro_bias - self._k_level_bias * dt * error,
-                                  -EKF2_GYR_B_LIM_RAD_S, EKF2_GYR_B_LIM_RAD_S)
+        up_body = frames.quat_to_rotmat(self._q)[..., 2, :]  # world up seen in the body: Rᵀ e3
+        error = np.cross(accel / np.maximum(norm, 1e-6) if shape else accel / norm, up_body)
+        if shape:
+            error = np.where(norm >= 1e-6, error, 0.0)
+        levelling = ~np.asarray(self.vision_aligned) if shape else True
+        self._gyro_bias = self._put(levelling, np.clip(self._gyro_bias - self._k_level_bias * dt * error,
+                                                       -EKF2_GYR_B_LIM_RAD_S, EKF2_GYR_B_LIM_RAD_S), self._gyro_bias)
         return self._k_level * error
 
     def _state_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -305,17 +345,27 @@ class Px4Estimator:
         self._q = frames.quat_normalize(frames.quat_multiply(self._q, frames.quat_from_small_rotation(body_rotvec)))
         self._corrected_rot = self._corrected_rot + body_rotvec
 
-    def _reset_position(self, pos_enu_m: np.ndarray) -> None:
-        delta = pos_enu_m - self._pos
+    def _reset_position(self, pos_enu_m: np.ndarray, trials) -> None:
+        delta = self._put(trials, pos_enu_m - self._pos, 0.0)
         self._correct_position(delta)
-        self.reset_count += 1
-        self.last_reset_pos_enu_m = delta
-        self.last_reset_yaw_rad = 0.0
+        self.reset_count = self.reset_count + trials
+        self.last_reset_pos_enu_m = self._put(trials, delta, self.last_reset_pos_enu_m)
+        self.last_reset_yaw_rad = self._put(trials, 0.0, self.last_reset_yaw_rad)
 
-    def _reset_yaw(self, q_meas: np.ndarray) -> None:
+    def _reset_yaw(self, q_meas: np.ndarray, trials) -> None:
         """Turn the estimate about world up so that its yaw is the measurement's (tilt kept)."""
-        d_yaw = float(frames.wrap_angle(frames.quat_to_euler_zyx(q_meas)[2] - frames.quat_to_euler_zyx(self._q)[2]))
-        about_up = np.array([math.cos(0.5 * d_yaw), 0.0, 0.0, math.sin(0.5 * d_yaw)])
-        self._q = frames.quat_normalize(frames.quat_multiply(about_up, self._q))
-        self._corrected_rot = self._corrected_rot + frames.quat_to_rotmat(self._q).T @ (_E3 * d_yaw)
-        self.last_reset_yaw_rad = d_yaw
+        shape = self.batch_shape
+        d_yaw = frames.wrap_angle(frames.quat_to_euler_zyx(q_meas)[..., 2] - frames.quat_to_euler_zyx(self._q)[..., 2])
+        if not shape:
+            d_yaw = float(d_yaw)
+            about_up = np.array([math.cos(0.5 * d_yaw), 0.0, 0.0, math.sin(0.5 * d_yaw)])
+            turn_body = frames.quat_to_rotmat(frames.quat_normalize(frames.quat_multiply(about_up, self._q))).T @ (_E3 * d_yaw)
+        else:
+            d_yaw = np.where(trials, d_yaw, 0.0)
+            zero = np.zeros_like(d_yaw)
+            about_up = np.stack([np.cos(0.5 * d_yaw), zero, zero, np.sin(0.5 * d_yaw)], axis=-1)
+            turned = frames.quat_normalize(frames.quat_multiply(about_up, self._q))
+            turn_body = np.einsum("...ji,...j->...i", frames.quat_to_rotmat(turned), _E3 * d_yaw[..., None])
+        self._q = self._put(trials, frames.quat_normalize(frames.quat_multiply(about_up, self._q)), self._q)
+        self._corrected_rot = self._corrected_rot + self._put(trials, turn_body, 0.0)
+        self.last_reset_yaw_rad = self._put(trials, d_yaw, self.last_reset_yaw_rad)

@@ -173,3 +173,71 @@ def test_the_gyro_reaches_the_rate_loop_through_px4s_filters():
     for k in range(100):
         filt.update(dt, [2.0 * k * dt, 0.0, 0.0])
     assert filt.angular_accel[0] == pytest.approx(2.0, rel=1e-6)
+
+
+class Recorder:
+    """Stands in for a feed's estimator: forwards every call to it and notes each call, with the
+    estimate after every IMU sample."""
+
+    def __init__(self, est: Px4Estimator):
+        self.est, self.calls, self.after_imu = est, [], []
+
+    def imu(self, sample):
+        self.est.imu(sample)
+        self.calls.append(("imu", sample))
+        self.after_imu.append(state_of(self.est))
+
+    def vision(self, pose, arrival, delay):
+        self.est.vision(pose, arrival, delay)
+        self.calls.append(("vision", pose, arrival, delay))
+
+    def __getattr__(self, name):
+        return getattr(self.est, name)
+
+
+def state_of(est: Px4Estimator) -> np.ndarray:
+    return np.concatenate([est.pos_enu_m, est.vel_enu_m_s, est.q_wxyz, est.gyro_bias_flu_rad_s, est.accel_bias_flu_m_s2,
+                           est.rates_flu_rad_s, est.last_reset_pos_enu_m, np.stack([est.reset_count, est.last_reset_yaw_rad], -1)],
+                          axis=-1)
+
+
+def test_a_batch_estimates_each_trial_as_its_own_estimator_does():
+    """Three trials fed differently: one throughout, one whose first pose comes late and turned,
+    one whose poses stop for longer than EKF2_NOAID_TOUT and come back. The batch, given each
+    trial's IMU samples and each pose as it reaches its trial, follows every trial's own estimator."""
+    feeds = [Feed(wobble, seed=1), Feed(wobble, pos=(1.0, -2.0, 0.5), rpy=(0.1, -0.05, 2.0), seed=2),
+             Feed(at_rest, rpy=(0.0, 0.0, -1.0), seed=3)]
+    for feed in feeds:
+        feed.est = Recorder(feed.est)
+    feeds[0].run(6.0)
+    feeds[1].poses = False
+    feeds[1].run(1.0)
+    feeds[1].poses = True
+    feeds[1].run(5.0)
+    feeds[2].run(0.5)
+    feeds[2].poses = False
+    feeds[2].run(5.2)
+    feeds[2].poses = True
+    feeds[2].run(0.3)
+    assert feeds[2].est.reset_count == 2 and feeds[1].est.reset_count == 1
+
+    batch = Px4Estimator(250.0, batch_shape=(3,))
+    calls = [deque(feed.est.calls) for feed in feeds]
+    after_imu = []
+    while any(calls):
+        # every trial's IMU sample of the instant, then the poses that reach trials then
+        samples = [queue.popleft()[1] for queue in calls]
+        batch.imu(ImuSample(samples[0].t_s, np.stack([s.gyro_flu_rad_s for s in samples]),
+                            np.stack([s.accel_flu_m_s2 for s in samples])))
+        after_imu.append(state_of(batch))
+        while any(queue and queue[0][0] == "vision" for queue in calls):
+            reached = np.array([bool(queue) and queue[0][0] == "vision" for queue in calls])
+            arrivals = {queue[0][2] for queue, hit in zip(calls, reached) if hit}
+            assert len(arrivals) == 1  # poses reach a batch's trials at one instant
+            poses = [queue.popleft()[1] if hit else PoseSample(0.0, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+                     for queue, hit in zip(calls, reached)]
+            batch.vision(PoseSample(0.0, np.stack([p.pos_enu_m for p in poses]), np.stack([p.q_wxyz for p in poses])),
+                         arrivals.pop(), EV_DELAY_S, trials=reached)
+    batch_states = np.array(after_imu)
+    for k, feed in enumerate(feeds):
+        np.testing.assert_allclose(batch_states[:, k], np.array(feed.est.after_imu), rtol=0.0, atol=1e-12)
