@@ -61,13 +61,17 @@ control group 0) goes straight to the mixer, its FLU torques as FRD controls (x,
 PX4's collective; :meth:`Px4StandIn.position_hold` runs position control first. States are ENU/FLU
 (the repository's frames); PX4's FRD exists only in the rate loop and the mixer, through
 ``companion.frames``. Every trial of ``batch_shape`` has its own state; one trial runs on Python
-floats, a batch on numpy arrays, through one code path.
+floats, a batch on numpy arrays, through one code path. The commander says which way in with a
+:class:`Demand` (:meth:`Px4StandIn.drive`); a batch's trials may each go their own way, and each
+module's state then moves only in the trials that went through it.
 """
 
 from __future__ import annotations
 
+import enum
 import math
-from typing import Mapping
+from dataclasses import dataclass
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -134,6 +138,53 @@ def _z_axis(q):
     return (2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y))
 
 
+class DemandKind(enum.IntEnum):
+    """Which of the autopilot's ways in the commander takes for the next control period."""
+
+    OFF = 0  # disarmed, or disarming now: the motors stop
+    ACTUATORS = 1  # torque mode: the companion's actuator setpoint straight to the mixer
+    ATTITUDE = 2  # an attitude setpoint through attitude and rate control
+    POSITION = 3  # PX4's own position control (HOLD, LAND)
+
+
+_IDENTITY_Q = (1.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Demand:
+    """What the commander asks of the autopilot for one control period: its kind and the figures
+    that kind needs. A batch's (:meth:`stack`) holds arrays over the batch: ``kind`` per trial, and
+    each figure a placeholder in the trials of the other kinds."""
+
+    kind: DemandKind | np.ndarray
+    attitude: AttitudeSetpoint | None = None  # ATTITUDE
+    actuators: ActuatorSetpoint | None = None  # ACTUATORS
+    pos_sp_enu_m: np.ndarray | None = None  # POSITION: the position held, its velocity feed-forward and heading
+    vel_sp_enu_m_s: np.ndarray | None = None
+    yaw_sp_rad: float | np.ndarray = 0.0
+    reset_position: bool | np.ndarray = False  # POSITION: a position mode entered now, its controller afresh
+
+    @classmethod
+    def stack(cls, demands: Sequence["Demand"], shape: tuple[int, ...]) -> "Demand":
+        """The demands of every trial of a batch (one per trial of the flattened ``shape``) as one."""
+        kinds = [d.kind for d in demands]
+
+        def column(kind: DemandKind, figure, placeholder) -> np.ndarray:
+            rows = [figure(d) if k is kind else placeholder for d, k in zip(demands, kinds)]
+            return np.asarray(rows, dtype=float).reshape(shape + np.shape(placeholder))
+
+        return cls(
+            kind=np.asarray(kinds, dtype=int).reshape(shape),
+            attitude=AttitudeSetpoint(column(DemandKind.ATTITUDE, lambda d: d.attitude.q_wxyz, _IDENTITY_Q),
+                                      column(DemandKind.ATTITUDE, lambda d: d.attitude.thrust_norm, 0.0)),
+            actuators=ActuatorSetpoint(column(DemandKind.ACTUATORS, lambda d: d.actuators.torque_norm_flu, (0.0,) * 3),
+                                       column(DemandKind.ACTUATORS, lambda d: d.actuators.thrust_norm, 0.0)),
+            pos_sp_enu_m=column(DemandKind.POSITION, lambda d: d.pos_sp_enu_m, (0.0,) * 3),
+            vel_sp_enu_m_s=column(DemandKind.POSITION, lambda d: d.vel_sp_enu_m_s, (0.0,) * 3),
+            yaw_sp_rad=column(DemandKind.POSITION, lambda d: d.yaw_sp_rad, 0.0),
+            reset_position=np.asarray([bool(d.reset_position) for d in demands]).reshape(shape))
+
+
 class Px4StandIn:
     """PX4's position, attitude and rate control and its mixer (see the module docstring).
 
@@ -159,11 +210,18 @@ class Px4StandIn:
         self.saturation_negative = [no, no, no]
         self.reset_position_control()
 
-    def reset_position_control(self) -> None:
-        """PX4 starts its position controller afresh when a position mode is entered."""
+    def reset_position_control(self, trials=None) -> None:
+        """PX4 starts its position controller afresh when a position mode is entered (in a batch's
+        ``trials``, a mask; all when None)."""
         full, shape = self._ops.full, self.batch_shape
+        if trials is not None and shape:
+            self.vel_integral = [np.where(trials, 0.0, v) for v in self.vel_integral]
+            self._vel_dot = [np.where(trials, 0.0, v) for v in self._vel_dot]
+            self._vel_fresh = self._vel_fresh | trials
+            return
         self.vel_integral = [full(0.0, shape) for _ in range(3)]  # ENU, m/s²
         self._vel_previous: list | None = None
+        self._vel_fresh = np.ones(shape, dtype=bool)  # a batch's trials with no velocity yet to difference
         self._vel_dot = [full(0.0, shape) for _ in range(3)]
 
     @property
@@ -176,6 +234,65 @@ class Px4StandIn:
         return out
 
     # --- the three ways in ----------------------------------------------------------------------
+
+    def drive(self, dt_s: float, demand: Demand, q_wxyz, rates_flu_rad_s, angular_accel_flu_rad_s2, landed,
+              pos_enu_m, vel_enu_m_s) -> np.ndarray:
+        """Motor outputs (..., 4), 0..1, for the commander's demand, on the estimate given."""
+        if not self.batch_shape:
+            if demand.reset_position:
+                self.reset_position_control()
+            kind = DemandKind(demand.kind)
+            if kind is DemandKind.OFF:
+                return np.zeros(4)
+            if kind is DemandKind.ACTUATORS:
+                return self.actuators(demand.actuators)
+            if kind is DemandKind.ATTITUDE:
+                return self.attitude(dt_s, demand.attitude, q_wxyz, rates_flu_rad_s, angular_accel_flu_rad_s2, landed)
+            return self.position_hold(dt_s, demand.pos_sp_enu_m, demand.vel_sp_enu_m_s, demand.yaw_sp_rad, pos_enu_m,
+                                      vel_enu_m_s, q_wxyz, rates_flu_rad_s, angular_accel_flu_rad_s2, landed)
+        return self._drive_batch(dt_s, demand, q_wxyz, rates_flu_rad_s, angular_accel_flu_rad_s2, landed,
+                                 pos_enu_m, vel_enu_m_s)
+
+    def _drive_batch(self, dt_s, demand, q_wxyz, rates_flu, angular_accel_flu, landed, pos_enu_m, vel_enu_m_s):
+        """Each trial through its own way in; every module's state kept where a trial did not pass."""
+        ops, shape = self._ops, self.batch_shape
+        kind = np.asarray(demand.kind)
+        position, actuating = kind == DemandKind.POSITION, kind == DemandKind.ACTUATORS
+        controlled = position | (kind == DemandKind.ATTITUDE)
+        reset = np.asarray(demand.reset_position) & position
+        if np.any(reset):
+            self.reset_position_control(reset)
+        q = ops.components(q_wxyz, shape, 4)
+        qd = ops.components(demand.attitude.q_wxyz, shape, 4)
+        thrust = np.asarray(demand.attitude.thrust_norm, dtype=float)
+        if np.any(position):
+            kept = (self.vel_integral, self._vel_dot, self._vel_previous, self._vel_fresh)
+            comps = (ops.components(v, shape, 3) for v in (demand.pos_sp_enu_m, demand.vel_sp_enu_m_s, pos_enu_m, vel_enu_m_s))
+            thrust_vector = self._position_control(dt_s, *comps)
+            self.vel_integral = [np.where(position, new, old) for new, old in zip(self.vel_integral, kept[0])]
+            self._vel_dot = [np.where(position, new, old) for new, old in zip(self._vel_dot, kept[1])]
+            if kept[2] is not None:
+                self._vel_previous = [np.where(position, new, old) for new, old in zip(self._vel_previous, kept[2])]
+            self._vel_fresh = np.where(position, False, kept[3])
+            qd = [np.where(position, a, b) for a, b in zip(self._thrust_to_attitude(thrust_vector, demand.yaw_sp_rad), qd)]
+            tx, ty, tz = thrust_vector
+            thrust = np.where(position, ops.sqrt(tx * tx + ty * ty + tz * tz), thrust)
+        saturation = (self.saturation_positive, self.saturation_negative)
+        out = np.zeros(shape + (4,))
+        if np.any(controlled):
+            integral = self.rate_integral
+            motors = self._attitude_to_motors(dt_s, q, qd, thrust, rates_flu, angular_accel_flu, landed)
+            self.rate_integral = [np.where(controlled, new, old) for new, old in zip(self.rate_integral, integral)]
+            out = np.where(controlled[..., None], motors, out)
+            saturation = tuple([np.where(controlled, new, old) for new, old in zip(now, before)]
+                               for now, before in zip((self.saturation_positive, self.saturation_negative), saturation))
+        if np.any(actuating):
+            motors = self.actuators(demand.actuators)
+            out = np.where(actuating[..., None], motors, out)
+            saturation = tuple([np.where(actuating, new, old) for new, old in zip(now, before)]
+                               for now, before in zip((self.saturation_positive, self.saturation_negative), saturation))
+        self.saturation_positive, self.saturation_negative = saturation
+        return out
 
     def actuators(self, sp: ActuatorSetpoint) -> np.ndarray:
         """Torque mode: normalised FLU torques and thrust → motor outputs (..., 4), 0..1."""
@@ -257,12 +374,17 @@ class Px4StandIn:
         return tx, ty, tz
 
     def _differentiate_velocity(self, dt_s, vel) -> None:
-        """PX4 1.13's BlockDerivative of the velocity estimate, low-passed at MPC_VELD_LP."""
+        """PX4 1.13's BlockDerivative of the velocity estimate, low-passed at MPC_VELD_LP (from a
+        batch's trials' second velocity since their reset)."""
         if self._vel_previous is not None and dt_s > 0.0:
             b = 2.0 * math.pi * MPC_VELD_LP_HZ * dt_s
             a = b / (1.0 + b)
-            self._vel_dot = [d + a * ((v - p) / dt_s - d) for d, v, p in zip(self._vel_dot, vel, self._vel_previous)]
+            vel_dot = [d + a * ((v - p) / dt_s - d) for d, v, p in zip(self._vel_dot, vel, self._vel_previous)]
+            fresh = self._vel_fresh
+            self._vel_dot = vel_dot if not self.batch_shape else [np.where(fresh, d, n) for d, n in zip(self._vel_dot, vel_dot)]
         self._vel_previous = vel
+        if self.batch_shape:
+            self._vel_fresh = np.zeros(self.batch_shape, dtype=bool)
 
     def _limit_tilt(self, ux, uy, uz):
         """ControlMath::limitTilt: the unit thrust direction at most MPC_TILTMAX_AIR from up."""

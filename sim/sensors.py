@@ -66,16 +66,9 @@ class MocapSensor:
     def __init__(self, cfg: MocapSensorConfig | Sequence[MocapSensorConfig], rng: np.random.Generator | Sequence[np.random.Generator],
                  enabled: bool = True, batch_shape: tuple[int, ...] = ()):
         self.batch_shape = shape = tuple(int(n) for n in batch_shape)
-        cfgs = _per_trial_configs("mocap cfg", cfg, shape)
-        self.cfg = cfgs[0]
-        if any(c.rate_hz != self.cfg.rate_hz for c in cfgs):
-            raise ConfigError("mocap cfg: the trials of a batch share one frame rate (rate_hz)")
         self._rngs = _per_trial_rngs(rng, shape)
         self.enabled = enabled
-        self.latency_s = per_trial([c.latency_s for c in cfgs], shape)
-        self._pos_noise_m = per_trial([c.pos_noise_m for c in cfgs], shape)
-        self._att_noise_rad = per_trial([c.att_noise_rad for c in cfgs], shape)
-        self._dropout_prob = per_trial([c.dropout_prob for c in cfgs], shape)
+        self.configure(cfg)
         self.period_s = 1.0 / self.cfg.rate_hz
         self._next_frame = 0
         self._previous: tuple[float, np.ndarray, np.ndarray] | None = None
@@ -89,6 +82,19 @@ class MocapSensor:
         self._forced: list[tuple] = []
         self.frames_captured = 0
         self.frames_lost = np.zeros(shape, dtype=int) if shape else 0
+
+    def configure(self, cfg: MocapSensorConfig | Sequence[MocapSensorConfig]) -> None:
+        """The settings from now on (one section, or one per trial of a batch); the frame rate stays."""
+        shape = self.batch_shape
+        cfgs = _per_trial_configs("mocap cfg", cfg, shape)
+        rate_hz = getattr(self, "cfg", cfgs[0]).rate_hz
+        if any(c.rate_hz != rate_hz for c in cfgs):
+            raise ConfigError(f"mocap cfg: rate_hz must stay {rate_hz:g} Hz, shared by every trial")
+        self.cfg = cfgs[0]
+        self.latency_s = per_trial([c.latency_s for c in cfgs], shape)
+        self._pos_noise_m = per_trial([c.pos_noise_m for c in cfgs], shape)
+        self._att_noise_rad = per_trial([c.att_noise_rad for c in cfgs], shape)
+        self._dropout_prob = per_trial([c.dropout_prob for c in cfgs], shape)
 
     def force_dropout(self, t0_s, t1_s) -> None:
         """Lose every frame captured in [t0_s, t1_s): floats, or arrays over a batch (a trial

@@ -52,7 +52,7 @@ from companion.types import (
     VehicleTelemetry,
 )
 
-from .autopilot import Px4StandIn
+from .autopilot import Demand, DemandKind, Px4StandIn
 from .plant import Plant, Scene
 from .px4_estimator import Px4Estimator
 from .sensors import ImuSensor, JointEncoder, MocapSensor
@@ -220,15 +220,15 @@ class Commander:
         else:
             self.setpoint, self.setpoint_t_s = message, arrival_s
 
-    def rotor_commands(self, dt_s: float) -> np.ndarray:
-        """The autopilot's motor outputs (4,), 0..1, for the next ``dt_s``, on its own estimate."""
+    def demand(self) -> Demand:
+        """What the autopilot is to do for the next control period, on its own estimate."""
         w = self._world
         plant = w.plant
         est = w.estimator
         self._follow_estimator_resets()
         if not self.armed:
             self._position_control_active = False
-            return np.zeros(4)
+            return Demand(DemandKind.OFF)
         t = w.t_s
         # the plant's ground contact stands in for PX4's land detector (in air, touchdown)
         if not plant.on_ground:
@@ -242,34 +242,30 @@ class Commander:
             self._switch_mode(FlightMode.HOLD if action == 5 else FlightMode.LAND)
         if not self.took_off and t - self.armed_t_s > self.params["COM_DISARM_PRFLT"] and self.mode is not FlightMode.OFFBOARD:
             self._disarm("auto-disarm: no take-off")
-            return np.zeros(4)
+            return Demand(DemandKind.OFF)
         if self.mode is FlightMode.LAND and self.took_off and not math.isnan(self.touchdown_t_s) \
                 and t - self.touchdown_t_s >= self.params["COM_DISARM_LAND"]:
             self._disarm("auto-disarm: landed")
-            return np.zeros(4)
-        ap = w.autopilot
+            return Demand(DemandKind.OFF)
         landed = plant.on_ground
-        q, rates, angular_accel = est.q_wxyz, est.rates_flu_rad_s, est.angular_accel_flu_rad_s2
         flying_position = self.mode is not FlightMode.OFFBOARD and self._hold is not None \
             and not (landed and not self.took_off)
-        if flying_position and not self._position_control_active:
-            ap.reset_position_control()
+        entering = flying_position and not self._position_control_active
         self._position_control_active = flying_position
         if self.mode is FlightMode.OFFBOARD and self.setpoint is not None:
             if isinstance(self.setpoint, ActuatorSetpoint):
-                return ap.actuators(self.setpoint)
-            return ap.attitude(dt_s, self.setpoint, q, rates, angular_accel, landed)
+                return Demand(DemandKind.ACTUATORS, actuators=self.setpoint)
+            return Demand(DemandKind.ATTITUDE, attitude=self.setpoint)
         if not flying_position:  # armed on the ground: idle, level at the present heading
             level = frames.euler_zyx_to_quat(np.array([0.0, 0.0, est.yaw_rad]))
-            return ap.attitude(dt_s, AttitudeSetpoint(level, IDLE_THRUST_NORM), q, rates, angular_accel, landed)
-        pos = est.pos_enu_m
+            return Demand(DemandKind.ATTITUDE, attitude=AttitudeSetpoint(level, IDLE_THRUST_NORM))
         target = self._hold.pos_enu_m.copy()
         vel_sp = np.zeros(3)
         if self.mode is FlightMode.LAND:
             vel_sp[2] = -self.params["MPC_LAND_SPEED"]
-            target[2] = pos[2]
-        return ap.position_hold(dt_s, target, vel_sp, self._hold.yaw_rad, pos, est.vel_enu_m_s, q, rates,
-                                angular_accel, landed)
+            target[2] = est.pos_enu_m[2]
+        return Demand(DemandKind.POSITION, pos_sp_enu_m=target, vel_sp_enu_m_s=vel_sp, yaw_sp_rad=self._hold.yaw_rad,
+                      reset_position=entering)
 
     def _follow_estimator_resets(self) -> None:
         """Move the hold target with the estimate when EKF2 resets it (a first vision pose, vision
@@ -334,7 +330,7 @@ class SimWorld:
         plant = self.plant
         while plant.t_s + 0.5 * self.physics_dt_s < t_s:
             if self._step_index % AUTOPILOT_DIVIDER == 0:
-                plant.set_motor_outputs(self.commander.rotor_commands(AUTOPILOT_DIVIDER * self.physics_dt_s))
+                plant.set_motor_outputs(self._motor_outputs(self.commander.demand(), AUTOPILOT_DIVIDER * self.physics_dt_s))
             crossing = plant.t_s + 1.5 * self.physics_dt_s >= self.mocap_sensor.next_capture_s
             if crossing:  # the sensor interpolates between the records around each capture instant
                 self.mocap_sensor.record(plant.t_s, plant.frame_centre_enu_m, plant.q_wxyz)
@@ -348,6 +344,14 @@ class SimWorld:
                                                    plant.rotor_thrust_n)
                 self.estimator.imu(self._imu)
                 self._next_imu_s += self._imu_period_s
+
+    def _motor_outputs(self, demand: Demand, dt_s: float) -> np.ndarray:
+        """The autopilot's motor outputs (0..1) for the demand, on its estimator's state."""
+        est = self.estimator
+        if demand.kind is DemandKind.OFF:
+            return np.zeros(4)
+        return self.autopilot.drive(dt_s, demand, est.q_wxyz, est.rates_flu_rad_s, est.angular_accel_flu_rad_s2,
+                                    self.plant.on_ground, est.pos_enu_m, est.vel_enu_m_s)
 
     # --- readings ---------------------------------------------------------------------------
 

@@ -44,7 +44,7 @@ async def sim_pose_rig() -> PoseSourceRig:
     world = SimWorld(with_changes(CFG, sim=with_changes(CFG.sim, mocap=untracked)), Scene(), seed=SEED)
 
     def begin_tracking() -> None:
-        world.mocap_sensor.cfg = CFG.sim.mocap
+        world.mocap_sensor.configure(CFG.sim.mocap)
 
     async def close() -> None:
         return None

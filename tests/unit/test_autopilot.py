@@ -20,7 +20,7 @@ import pytest
 from companion import frames
 from companion.config import load_vehicle
 from companion.types import ActuatorSetpoint, AttitudeSetpoint, ImuSample, PoseSample
-from sim.autopilot import (MC_ATT_P, MC_RATE_D, MC_RATE_I, MC_RATE_MAX_RAD_S, MC_RATE_P, MC_YAW_WEIGHT, MIX_PITCH,
+from sim.autopilot import (Demand, DemandKind, MC_ATT_P, MC_RATE_D, MC_RATE_I, MC_RATE_MAX_RAD_S, MC_RATE_P, MC_YAW_WEIGHT, MIX_PITCH,
                            MIX_ROLL, MIX_THRUST, MIX_YAW, MPC_XY_P, MPC_XY_VEL_I_ACC, MPC_XY_VEL_P_ACC, MPC_Z_P,
                            MPC_Z_VEL_P_ACC, Px4StandIn)
 from sim.px4_estimator import Px4Estimator
@@ -122,6 +122,46 @@ def test_a_batch_mixes_each_trial_as_one():
 
 
 # --- PX4's default gains ------------------------------------------------------------------------------
+
+def _demand(trial: int, k: int) -> Demand:
+    """Trial ``trial``'s demand at period ``k``: each trial changes its way in at its own times."""
+    tilt = frames.euler_zyx_to_quat(np.array([0.1 * math.sin(0.05 * k + trial), -0.05, 0.3 * trial]))
+    attitude = Demand(DemandKind.ATTITUDE, attitude=AttitudeSetpoint(tilt, 0.4 + 0.01 * trial))
+    hold = Demand(DemandKind.POSITION, pos_sp_enu_m=np.array([0.2 * trial, -0.1, 1.0]), yaw_sp_rad=0.2 * trial,
+                  vel_sp_enu_m_s=np.array([0.0, 0.0, -0.7 if trial == 2 else 0.0]), reset_position=k in (0, 40, 60))
+    torque = Demand(DemandKind.ACTUATORS, actuators=ActuatorSetpoint(np.array([0.02 * math.sin(0.1 * k), 0.3, -0.01]), 0.45))
+    script = {0: (attitude, hold, hold, attitude), 1: (torque, torque, attitude, torque), 2: (hold, hold, hold, hold),
+              3: (Demand(DemandKind.OFF), attitude, hold, Demand(DemandKind.OFF))}[trial]
+    return script[min(k // 20, 3)] if k < 40 else script[2 if k < 60 else 3]
+
+
+def test_a_batch_of_autopilots_follows_each_trials_own_demands():
+    """Four trials, each changing between attitude, position, torque mode and off at its own
+    ticks: every trial's outputs and integrators are those of its own autopilot, its position
+    controller reset when its position mode begins."""
+    n = 4
+    batch = Px4StandIn(CFG, batch_shape=(n,))
+    singles = [Px4StandIn(CFG) for _ in range(n)]
+    kinds_seen = set()
+    for k in range(80):
+        q = frames.euler_zyx_to_quat(np.array([[0.05 * math.cos(0.07 * k + i), 0.02 * i, 0.1 * i] for i in range(n)]))
+        rates = np.array([[0.1 * math.sin(0.2 * k), -0.05 * i, 0.02] for i in range(n)])
+        accel = np.array([[0.5, -0.2 * i, 0.0] for i in range(n)])
+        pos = np.array([[0.01 * k, 0.1 * i, 0.9] for i in range(n)])
+        vel = np.array([[0.1, -0.02 * k, 0.05 * i] for i in range(n)])
+        landed = np.array([k < 5, False, False, k > 70])
+        demands = [_demand(i, k) for i in range(n)]
+        kinds_seen.update(d.kind for d in demands)
+        out = batch.drive(0.004, Demand.stack(demands, (n,)), q, rates, accel, landed, pos, vel)
+        for i, single in enumerate(singles):
+            mine = single.drive(0.004, demands[i], q[i], rates[i], accel[i], bool(landed[i]), pos[i], vel[i])
+            np.testing.assert_allclose(out[i], mine, rtol=0.0, atol=1e-12)
+            np.testing.assert_allclose([v[i] for v in batch.rate_integral], single.rate_integral, rtol=0.0, atol=1e-12)
+            np.testing.assert_allclose([v[i] for v in batch.vel_integral], single.vel_integral, rtol=0.0, atol=1e-12)
+            assert [bool(v[i]) for v in batch.saturation_positive + batch.saturation_negative] == \
+                [bool(v) for v in single.saturation_positive + single.saturation_negative]
+    assert kinds_seen == set(DemandKind)
+
 
 def test_first_step_responses_carry_px4s_attitude_and_rate_gains():
     """First step from rest, integrators empty: torque = MC_*RATE_P · rate setpoint, the rate
