@@ -103,8 +103,23 @@ class MocapSensor:
         none = np.isnan(t0) & np.isnan(t1)
         if not np.all(none | (np.isfinite(t0) & np.isfinite(t1) & (t0 <= t1))):
             raise InputRejected(f"force_dropout t1_s = {t1_s!r}: must be finite and ≥ t0_s = {t0_s!r}")
-        self._forced.append((float(t0), float(t1)) if not self.batch_shape else
-                            (np.broadcast_to(t0, self.batch_shape), np.broadcast_to(t1, self.batch_shape)))
+        if not self.batch_shape:
+            self._forced.append((float(t0), float(t1)))
+            return
+        # a batch keeps a table of windows per trial: each trial's goes into its first free slot
+        t0, t1 = np.broadcast_to(t0, self.batch_shape), np.broadcast_to(t1, self.batch_shape)
+        given = ~np.broadcast_to(none, self.batch_shape)
+        if not self._forced:
+            self._forced = [np.full(self.batch_shape + (0,), np.nan), np.full(self.batch_shape + (0,), np.nan)]
+        starts, ends = self._forced
+        free = np.isnan(starts)
+        if np.any(given & ~free.any(axis=-1)):
+            starts, ends = (np.concatenate([a, np.full(self.batch_shape + (1,), np.nan)], axis=-1) for a in (starts, ends))
+            free = np.isnan(starts)
+        slot = np.argmax(free, axis=-1)
+        rows = np.nonzero(given)
+        starts[rows + (slot[rows],)], ends[rows + (slot[rows],)] = t0[rows], t1[rows]
+        self._forced = [starts, ends]
 
     @property
     def next_capture_s(self) -> float:
@@ -149,8 +164,12 @@ class MocapSensor:
         # Draw every frame's randomness, lost or not, so a forced window leaves the rest unchanged.
         pos_noise, att_noise, lost = self._draw()
         t = t_frame_s + _TIME_EPS_S
-        for t0, t1 in self._forced:
-            lost = lost | ((t0 <= t) & (t < t1))
+        if not self.batch_shape:
+            for t0, t1 in self._forced:
+                lost = lost or (t0 <= t < t1)
+        elif self._forced:
+            starts, ends = self._forced
+            lost = lost | np.any((starts <= t) & (t < ends), axis=-1)
         self.frames_captured += 1
         self.frames_lost = self.frames_lost + lost
         if np.all(lost):

@@ -33,11 +33,13 @@ import enum
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
 from companion import frames
 from companion.config import VehicleConfig
+from companion.errors import ConfigError, InputRejected
 from companion.types import (
     ActuatorSetpoint,
     AttitudeSetpoint,
@@ -116,9 +118,10 @@ class _Hold:
 
 class Commander:
     """PX4's arming, mode and failsafe rules (see the module docstring), and what the companion's
-    messages do on arrival: setpoints to the autopilot, vision poses to its estimator."""
+    messages do on arrival: setpoints to the autopilot, vision poses to its estimator. One trial's:
+    it sees the world through that trial's :class:`Lane`."""
 
-    def __init__(self, world: "SimWorld", params: dict[str, float] | None = None):
+    def __init__(self, world: "Lane", params: dict[str, float] | None = None):
         self._world = world
         self.params: dict[str, float] = dict(CONFIGURED_PARAMS)
         self.params["MPC_THR_HOVER"] = world.cfg.control.hover_thrust_norm
@@ -144,7 +147,7 @@ class Commander:
         self._receive_all_sent()
         if self.armed:
             return CommandResult.ACCEPTED
-        if not w.plant.on_ground:  # the plant's ground contact stands in for PX4's land detector
+        if not w.on_ground:  # the plant's ground contact stands in for PX4's land detector
             return CommandResult.DENIED
         if self.params["EKF2_EV_CTRL"] and w.t_s - self.ev_pose_t_s > EV_FRESH_S:
             self._event("arming denied: no external-vision position")
@@ -158,7 +161,7 @@ class Commander:
         self._receive_all_sent()
         if not self.armed:
             return CommandResult.ACCEPTED
-        if not force and not self._world.plant.on_ground:
+        if not force and not self._world.on_ground:
             self._event("disarm denied: in air")
             return CommandResult.DENIED
         self._disarm("disarmed" if not force else "killed")
@@ -191,13 +194,23 @@ class Commander:
 
     def offboard_setpoint(self, setpoint: Setpoint) -> None:
         """A setpoint sent now: it takes effect ``MAVLINK_DELAY_S`` later (:meth:`receive`)."""
-        self._inbox.append((self._world.t_s + MAVLINK_DELAY_S, setpoint))
+        self._queue(setpoint)
 
     def external_pose(self, pose: PoseSample) -> None:
         """A vision pose sent now: EKF2 gets it ``MAVLINK_DELAY_S`` later (:meth:`receive`); one
         without tracking or with a non-finite position is dropped, as PX4 drops it."""
         if pose.tracking_valid and np.all(np.isfinite(pose.pos_enu_m)):
-            self._inbox.append((self._world.t_s + MAVLINK_DELAY_S, pose))
+            self._queue(pose)
+
+    def _queue(self, message: Setpoint | PoseSample) -> None:
+        arrival = self._world.t_s + MAVLINK_DELAY_S
+        self._inbox.append((arrival, message))
+        self._world.queued(arrival)
+
+    @property
+    def next_arrival_s(self) -> float:
+        """When the oldest message on the link reaches the autopilot (inf: none under way)."""
+        return self._inbox[0][0] if self._inbox else math.inf
 
     # --- per physics step -------------------------------------------------------------------
 
@@ -223,7 +236,6 @@ class Commander:
     def demand(self) -> Demand:
         """What the autopilot is to do for the next control period, on its own estimate."""
         w = self._world
-        plant = w.plant
         est = w.estimator
         self._follow_estimator_resets()
         if not self.armed:
@@ -231,7 +243,8 @@ class Commander:
             return Demand(DemandKind.OFF)
         t = w.t_s
         # the plant's ground contact stands in for PX4's land detector (in air, touchdown)
-        if not plant.on_ground:
+        landed = w.on_ground
+        if not landed:
             self.took_off = True
             self.touchdown_t_s = math.nan
         elif self.took_off and math.isnan(self.touchdown_t_s):
@@ -247,7 +260,6 @@ class Commander:
                 and t - self.touchdown_t_s >= self.params["COM_DISARM_LAND"]:
             self._disarm("auto-disarm: landed")
             return Demand(DemandKind.OFF)
-        landed = plant.on_ground
         flying_position = self.mode is not FlightMode.OFFBOARD and self._hold is not None \
             and not (landed and not self.took_off)
         entering = flying_position and not self._position_control_active
@@ -288,21 +300,49 @@ class Commander:
 
 
 class SimWorld:
-    """Plant + commander + sensors, advanced in fixed physics steps by :meth:`step_to`."""
+    """Plant + commanders + sensors, advanced in fixed physics steps by :meth:`step_to`.
 
-    def __init__(self, cfg: VehicleConfig, scene: Scene, seed: int = 0,
-                 px4_params: dict[str, float] | None = None, truth: TruthVehicle | None = None):
-        self.cfg = cfg  # the nominal vehicle: what the autopilot stand-in is configured for
-        self.truth = truth if truth is not None else nominal_truth(cfg)
-        rng = np.random.default_rng(seed)
-        self.plant = Plant(cfg, scene, seed=int(rng.integers(2 ** 31)), truth=self.truth)
-        self.commander = Commander(self, px4_params)
-        self.autopilot = Px4StandIn(cfg, params=self.commander.params)
-        self.estimator = Px4Estimator(cfg.sim.imu.rate_hz)
+    A batch (``batch_shape``, one axis) flies that many trials in one world, each with its own
+    commander: ``cfg`` (the simulator's settings per trial may differ where the plant's and the
+    mocap's may), ``scene`` and ``truth`` are one for all or one per trial, ``seed`` one integer
+    per trial (an integer ``s``: trial k's is ``s + k``). Trial k's world, as its devices and
+    commander see it, is :meth:`lane`; that of a world without a batch is the world itself, whose
+    readings (``telemetry`` …) are its lane's. Every trial of a batch draws its random streams from
+    its seed as a world of that seed alone does, and flies as that world flies.
+    """
+
+    def __init__(self, cfg: VehicleConfig | Sequence[VehicleConfig], scene: Scene | Sequence[Scene], seed=0,
+                 px4_params: dict[str, float] | None = None, truth: TruthVehicle | Sequence[TruthVehicle] | None = None,
+                 batch_shape: tuple[int, ...] = ()):
+        self.batch_shape = shape = tuple(int(n) for n in batch_shape)
+        if len(shape) > 1:
+            raise ConfigError(f"batch_shape = {shape}: a world's batch has one axis")
+        count = shape[0] if shape else 1
+        cfgs = _one_per_trial("cfg", cfg, count, shape)
+        scenes = _one_per_trial("scene", scene, count, shape)
+        truths = [t if t is not None else nominal_truth(c) for t, c in zip(_one_per_trial("truth", truth, count, shape), cfgs)]
+        seeds = [int(seed) + k for k in range(count)] if np.ndim(seed) == 0 else _one_per_trial("seed", list(seed), count, shape)
+        self.cfg = cfg = cfgs[0]  # the nominal vehicle: what the autopilot stand-in is configured for
+        self.truths = tuple(truths)
+        rngs = [np.random.default_rng(int(s)) for s in seeds]
+        plant_seeds = [int(rng.integers(2 ** 31)) for rng in rngs]
+
+        def each(items: list):
+            return items if shape else items[0]
+
+        self.plant = Plant(each(cfgs), each(scenes), seed=np.array(plant_seeds) if shape else plant_seeds[0],
+                           batch_shape=shape, truth=each(truths))
+        self._lanes = [Lane(self, k) for k in range(count)] if shape else [Lane(self, None)]
+        self.commanders = [Commander(lane, px4_params) for lane in self._lanes]
+        self.autopilot = Px4StandIn(cfg, batch_shape=shape, params=self.commanders[0].params)
+        self.estimator = Px4Estimator(cfg.sim.imu.rate_hz, batch_shape=shape)
         sensors_on = cfg.sim.sensors_enabled
-        self.mocap_sensor = MocapSensor(cfg.sim.mocap, np.random.default_rng(rng.integers(2 ** 31)), enabled=sensors_on)
-        self.imu_sensor = ImuSensor(cfg.sim.imu, np.random.default_rng(rng.integers(2 ** 31)), enabled=sensors_on,
-                                    misalignment_rad=self.truth.imu_misalignment_rad)
+        self.mocap_sensor = MocapSensor(each([c.sim.mocap for c in cfgs]),
+                                        each([np.random.default_rng(rng.integers(2 ** 31)) for rng in rngs]),
+                                        enabled=sensors_on, batch_shape=shape)
+        self.imu_sensor = ImuSensor(cfg.sim.imu, each([np.random.default_rng(rng.integers(2 ** 31)) for rng in rngs]),
+                                    enabled=sensors_on, batch_shape=shape,
+                                    misalignment_rad=np.array(each([t.imu_misalignment_rad for t in truths])))
         self.encoder = JointEncoder(cfg.sim.encoder)
         self.physics_dt_s = 1.0 / cfg.sim.physics_rate_hz
         self._imu_period_s = 1.0 / cfg.sim.imu.rate_hz
@@ -310,16 +350,50 @@ class SimWorld:
         self._imu: ImuSample | None = None
         self._step_index = 0
         # what the joints were last told (the plant starts holding its initial angles)
-        self.joint_goal: tuple[JointMode, np.ndarray] = (JointMode.POSITION, np.array(scene.start_alpha_rad, dtype=float))
+        start_alpha = np.array(scenes[0].start_alpha_rad, dtype=float)
+        self.joint_goal: tuple[JointMode, np.ndarray] = (JointMode.POSITION,
+                                                         np.broadcast_to(start_alpha, shape + (2,)).copy())
+        self._spool_duty = np.zeros(shape)
         self.mocap_sensor.record(0.0, self.plant.frame_centre_enu_m, self.plant.q_wxyz)
-        self.dropouts_after_arming_s: tuple[tuple[float, float], ...] = ()  # (start, end) after the first arming
+        # (start, end) after the first arming, per trial of a batch
+        self.dropouts_after_arming_s: tuple[tuple[float, float], ...] | list = () if not shape else [()] * count
+        self._next_arrival_s = math.inf  # a batch's: the soonest a message on any trial's link arrives
+        self._pending_vision: list[tuple[int, PoseSample, float, float]] = []
 
-    def arming_dropouts_begin(self) -> None:
+    @property
+    def commander(self) -> Commander:
+        """The commander of a world without a batch."""
+        if self.batch_shape:
+            raise ConfigError(f"a world of {self.batch_shape[0]} trials has one commander per trial: use commanders[k]")
+        return self.commanders[0]
+
+    @property
+    def truth(self) -> TruthVehicle:
+        """The true vehicle of a world without a batch."""
+        if self.batch_shape:
+            raise ConfigError(f"a world of {self.batch_shape[0]} trials has one truth per trial: use truths[k]")
+        return self.truths[0]
+
+    def lane(self, trial: int | None = None) -> "Lane":
+        """Trial ``trial``'s world (None: that of a world without a batch)."""
+        if (trial is None) != (not self.batch_shape):
+            raise ConfigError(f"lane({trial!r}): a world of batch {self.batch_shape} has "
+                              + ("lanes 0…n−1" if self.batch_shape else "one lane, lane()"))
+        return self._lanes[0 if trial is None else trial]
+
+    def arming_dropouts_begin(self, trial: int | None = None) -> None:
         """The vehicle armed: the mocap dropouts timed from arming are placed now (a sweep trial's,
         whose mission starts at its arming), once."""
-        for start, end in self.dropouts_after_arming_s:
-            self.mocap_sensor.force_dropout(self.t_s + start, self.t_s + end)
-        self.dropouts_after_arming_s = ()
+        if trial is None:
+            for start, end in self.dropouts_after_arming_s:
+                self.mocap_sensor.force_dropout(self.t_s + start, self.t_s + end)
+            self.dropouts_after_arming_s = ()
+            return
+        for start, end in self.dropouts_after_arming_s[trial]:
+            t0, t1 = np.full(self.batch_shape, np.nan), np.full(self.batch_shape, np.nan)
+            t0[trial], t1[trial] = self.t_s + start, self.t_s + end
+            self.mocap_sensor.force_dropout(t0, t1)
+        self.dropouts_after_arming_s[trial] = ()
 
     @property
     def t_s(self) -> float:
@@ -328,9 +402,12 @@ class SimWorld:
     def step_to(self, t_s: float) -> None:
         """Advance in whole physics steps until the world time reaches ``t_s`` (never past it by a step)."""
         plant = self.plant
+        batch = bool(self.batch_shape)
+        if batch:  # poses a command took in since the last step are fused before the world moves on
+            self.flush_vision()
         while plant.t_s + 0.5 * self.physics_dt_s < t_s:
             if self._step_index % AUTOPILOT_DIVIDER == 0:
-                plant.set_motor_outputs(self._motor_outputs(self.commander.demand(), AUTOPILOT_DIVIDER * self.physics_dt_s))
+                plant.set_motor_outputs(self._motor_outputs(AUTOPILOT_DIVIDER * self.physics_dt_s))
             crossing = plant.t_s + 1.5 * self.physics_dt_s >= self.mocap_sensor.next_capture_s
             if crossing:  # the sensor interpolates between the records around each capture instant
                 self.mocap_sensor.record(plant.t_s, plant.frame_centre_enu_m, plant.q_wxyz)
@@ -338,57 +415,256 @@ class SimWorld:
             self._step_index += 1
             if crossing:
                 self.mocap_sensor.record(plant.t_s, plant.frame_centre_enu_m, plant.q_wxyz)
-            self.commander.receive(plant.t_s)
+            if not batch:
+                self.commanders[0].receive(plant.t_s)
+            elif plant.t_s + 1e-9 >= self._next_arrival_s:
+                self._receive(plant.t_s)
             if plant.t_s + 1e-12 >= self._next_imu_s:
                 self._imu = self.imu_sensor.sample(plant.t_s, plant.omega_flu_rad_s, plant.specific_force_flu_m_s2,
                                                    plant.rotor_thrust_n)
                 self.estimator.imu(self._imu)
                 self._next_imu_s += self._imu_period_s
 
-    def _motor_outputs(self, demand: Demand, dt_s: float) -> np.ndarray:
-        """The autopilot's motor outputs (0..1) for the demand, on its estimator's state."""
+    def _motor_outputs(self, dt_s: float) -> np.ndarray:
+        """The autopilot's motor outputs (0..1) for every commander's demand, on its estimator's state."""
         est = self.estimator
-        if demand.kind is DemandKind.OFF:
-            return np.zeros(4)
+        if not self.batch_shape:
+            demand = self.commanders[0].demand()
+            if demand.kind is DemandKind.OFF:
+                return np.zeros(4)
+        else:
+            demands = [c.demand() for c in self.commanders]
+            if all(d.kind is DemandKind.OFF for d in demands):
+                return np.zeros(self.batch_shape + (4,))
+            demand = Demand.stack(demands, self.batch_shape)
+            self.flush_vision()
         return self.autopilot.drive(dt_s, demand, est.q_wxyz, est.rates_flu_rad_s, est.angular_accel_flu_rad_s2,
                                     self.plant.on_ground, est.pos_enu_m, est.vel_enu_m_s)
 
-    # --- readings ---------------------------------------------------------------------------
+    # --- a batch's links ------------------------------------------------------------------------
+
+    def queued(self, trial: int | None, arrival_s: float) -> None:
+        """A message set off on a trial's link, arriving at ``arrival_s``."""
+        if trial is not None:
+            self._next_arrival_s = min(self._next_arrival_s, arrival_s)
+
+    def _receive(self, t_s: float) -> None:
+        soonest = math.inf
+        for commander in self.commanders:
+            if commander.next_arrival_s <= t_s + 1e-9:
+                commander.receive(t_s)
+            soonest = min(soonest, commander.next_arrival_s)
+        self._next_arrival_s = soonest
+        self.flush_vision()
+
+    def vision(self, trial: int, pose: PoseSample, arrival_s: float, delay_s: float) -> None:
+        """A vision pose reached trial ``trial``'s estimator: fused with the others of the moment."""
+        self._pending_vision.append((trial, pose, arrival_s, delay_s))
+
+    def flush_vision(self) -> None:
+        """Fuse the poses that reached the batch's trials since the last flush: each trial's in
+        the order they came, the trials' together where they came at one instant."""
+        pending, self._pending_vision = self._pending_vision, []
+        while pending:
+            seen: set[int] = set()
+            now, later = [], []
+            arrival, delay = pending[0][2], pending[0][3]
+            for item in pending:
+                trial = item[0]
+                if trial in seen or item[2] != arrival or item[3] != delay:
+                    later.append(item)
+                    seen.add(trial)  # a trial's poses keep their order
+                else:
+                    now.append(item)
+                    seen.add(trial)
+            reached = np.zeros(self.batch_shape, dtype=bool)
+            pos = np.zeros(self.batch_shape + (3,))
+            q = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), self.batch_shape + (4,)).copy()
+            for trial, pose, _, _ in now:
+                reached[trial], pos[trial], q[trial] = True, pose.pos_enu_m, pose.q_wxyz
+            self.estimator.vision(PoseSample(t_s=arrival, pos_enu_m=pos, q_wxyz=q), arrival, delay, trials=reached)
+            pending = later
+
+    # --- readings (a world without a batch: its lane's) ----------------------------------------
+
+    def telemetry(self) -> VehicleTelemetry:
+        return self._lanes[0].telemetry()
+
+    def imu(self) -> ImuSample | None:
+        return self._lanes[0].imu()
+
+    def mocap(self) -> PoseSample | None:
+        return self._lanes[0].mocap()
+
+    def true_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._lanes[0].true_pose()
+
+    def set_joint_goal(self, mode: JointMode, value: np.ndarray) -> None:
+        self._lanes[0].set_joint_goal(mode, value)
+
+    def joint_state(self) -> JointState:
+        return self._lanes[0].joint_state()
+
+    def set_spool_duty(self, duty: float) -> None:
+        self._lanes[0].set_spool_duty(duty)
+
+    def spool_state(self) -> SpoolState:
+        return self._lanes[0].spool_state()
+
+
+def _one_per_trial(name: str, value, count: int, shape: tuple[int, ...]) -> list:
+    if not isinstance(value, (list, tuple)):
+        return [value] * count
+    if not shape or len(value) != count:
+        raise ConfigError(f"{name}: {len(value)} entries given: must be one or, for a batch, one per trial ({count})")
+    return list(value)
+
+
+class _LaneEstimator:
+    """One trial's view of a batch's PX4 estimator: what that trial's commander reads and sends."""
+
+    def __init__(self, world: SimWorld, trial: int):
+        self._world, self._trial = world, trial
+
+    def _est(self) -> Px4Estimator:
+        self._world.flush_vision()  # a pose that reached the trial is fused before its estimate is read
+        return self._world.estimator
+
+    @property
+    def pos_enu_m(self) -> np.ndarray:
+        return self._est().pos_enu_m[self._trial]
+
+    @property
+    def yaw_rad(self) -> float:
+        return float(frames.quat_to_euler_zyx(self._est().q_wxyz[self._trial])[2])
+
+    @property
+    def reset_count(self) -> int:
+        return int(self._est().reset_count[self._trial])
+
+    @property
+    def last_reset_pos_enu_m(self) -> np.ndarray:
+        return self._est().last_reset_pos_enu_m[self._trial]
+
+    @property
+    def last_reset_yaw_rad(self) -> float:
+        return float(self._est().last_reset_yaw_rad[self._trial])
+
+    def vision(self, pose: PoseSample, arrival_t_s: float, delay_s: float) -> None:
+        self._world.vision(self._trial, pose, arrival_t_s, delay_s)
+
+
+class Lane:
+    """One trial's world: what its commander reads and what its devices (``sim/devices.py``) read
+    and drive — a batch's row ``trial``, or a world without a batch (``trial`` None)."""
+
+    def __init__(self, world: SimWorld, trial: int | None):
+        self.world, self.trial = world, trial
+        self.cfg = world.cfg
+        self._estimator = None  # the world builds its estimator after its lanes: taken on first use
+        self._last_frame: PoseSample | None = None
+
+    def _row(self, value):
+        return value if self.trial is None else value[self.trial]
+
+    @property
+    def commander(self) -> Commander:
+        return self.world.commanders[0 if self.trial is None else self.trial]
+
+    @property
+    def t_s(self) -> float:
+        return self.world.plant.t_s
+
+    @property
+    def on_ground(self) -> bool:
+        return self.world.plant.on_ground if self.trial is None else bool(self.world.plant.on_ground[self.trial])
+
+    @property
+    def estimator(self):
+        if self._estimator is None:
+            self._estimator = self.world.estimator if self.trial is None else _LaneEstimator(self.world, self.trial)
+        return self._estimator
+
+    def arming_dropouts_begin(self) -> None:
+        self.world.arming_dropouts_begin(self.trial)
+
+    def queued(self, arrival_s: float) -> None:
+        self.world.queued(self.trial, arrival_s)
+
+    def step_to(self, t_s: float) -> None:
+        self.world.step_to(t_s)
+
+    # --- readings -----------------------------------------------------------------------------
 
     def telemetry(self) -> VehicleTelemetry:
         """What PX4 reports: its estimated attitude and rates; in air from the land detector's
         stand-in, the plant's ground contact."""
-        c, p, est = self.commander, self.plant, self.estimator
+        w, c = self.world, self.commander
+        w.flush_vision()
+        est = w.estimator
         return VehicleTelemetry(
-            t_s=p.t_s, armed=c.armed, flight_mode=c.mode, in_air=not p.on_ground,
-            q_wxyz=est.q_wxyz, rates_flu_rad_s=est.rates_flu_rad_s, imu=self._imu,
+            t_s=w.plant.t_s, armed=c.armed, flight_mode=c.mode, in_air=not self.on_ground,
+            q_wxyz=self._row(est.q_wxyz), rates_flu_rad_s=self._row(est.rates_flu_rad_s), imu=self.imu(),
             battery_v=BATTERY_V, health_ok=True)
 
     def imu(self) -> ImuSample | None:
-        return self._imu
+        sample = self.world._imu
+        if sample is None or self.trial is None:
+            return sample
+        return ImuSample(sample.t_s, sample.gyro_flu_rad_s[self.trial], sample.accel_flu_m_s2[self.trial])
 
     def mocap(self) -> PoseSample | None:
-        return self.mocap_sensor.latest(self.plant.t_s)
+        frame = self.world.mocap_sensor.latest(self.world.plant.t_s)
+        if self.trial is None:
+            return frame
+        k = self.trial
+        if not frame.tracking_valid[k]:
+            return None
+        last = self._last_frame
+        if last is None or last.frame_number != frame.frame_number[k]:  # one object per frame, as one trial's sensor keeps
+            last = PoseSample(t_s=float(frame.t_s[k]), pos_enu_m=frame.pos_enu_m[k].copy(), q_wxyz=frame.q_wxyz[k].copy(),
+                              tracking_valid=True, latency_s=float(frame.latency_s[k]), frame_number=int(frame.frame_number[k]))
+            self._last_frame = last
+        return last
 
     def true_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.plant.pos_enu_m.copy(), self.plant.q_wxyz.copy()
+        plant = self.world.plant
+        return self._row(plant.pos_enu_m).copy(), self._row(plant.q_wxyz).copy()
 
     def set_joint_goal(self, mode: JointMode, value: np.ndarray) -> None:
+        w = self.world
         goal = np.array(value, dtype=float)
-        self.plant.set_joint_goal(mode, goal)
-        self.joint_goal = (JointMode(mode), goal)
+        mode = JointMode(mode)
+        if self.trial is None:
+            w.plant.set_joint_goal(mode, goal)
+            w.joint_goal = (mode, goal)
+            return
+        if mode is not w.joint_goal[0] and w.batch_shape[0] > 1:
+            raise InputRejected(f"joint mode {mode.value}: the trials of a batch share one joint mode "
+                                f"({w.joint_goal[0].value})")
+        goals = w.joint_goal[1].copy()
+        goals[self.trial] = goal
+        w.plant.set_joint_goal(mode, goals)
+        w.joint_goal = (mode, goals)
 
     def joint_state(self) -> JointState:
-        p = self.plant
-        return JointState(t_s=p.t_s, alpha_rad=self.encoder.measure(p.servo_angle_rad), dalpha_rad_s=p.dchi[Chi.ALPHA].copy(),
-                          current_a=np.asarray(p.joint_current_a, dtype=float).copy())
+        p = self.world.plant
+        return JointState(t_s=p.t_s, alpha_rad=self.world.encoder.measure(self._row(p.servo_angle_rad)),
+                          dalpha_rad_s=self._row(p.dchi)[Chi.ALPHA].copy(),
+                          current_a=np.asarray(self._row(p.joint_current_a), dtype=float).copy())
 
     def set_spool_duty(self, duty: float) -> None:
-        self.plant.set_spool_duty(float(duty))
+        w = self.world
+        if self.trial is None:
+            w.plant.set_spool_duty(float(duty))
+            return
+        w._spool_duty[self.trial] = float(duty)
+        w.plant.set_spool_duty(w._spool_duty)
 
     def spool_state(self) -> SpoolState:
-        s = self.plant.spool
-        g = self.plant.gripper
-        return SpoolState(t_s=self.plant.t_s, spool_angle_rad=float(s.angle_rad), current_a=float(s.current_a),
-                          supply_v=float(s.supply_v), duty=float(s.duty), error_flags=0,
-                          band_closed=bool(g.closed))
+        s = self.world.plant.spool
+        g = self.world.plant.gripper
+        return SpoolState(t_s=self.world.plant.t_s, spool_angle_rad=float(self._row(np.asarray(s.angle_rad))),
+                          current_a=float(self._row(np.asarray(s.current_a))), supply_v=float(self._row(np.asarray(s.supply_v))),
+                          duty=float(self._row(np.asarray(s.duty))), error_flags=0,
+                          band_closed=bool(self._row(np.asarray(g.closed))))

@@ -1,0 +1,98 @@
+"""A world of a batch of trials (sim/world.py): each trial, with its own vehicle, draught, mocap
+latency and dropouts, arming and mode changes at its own times, flies as that trial's own world."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion import frames
+from companion.config import load_vehicle
+from companion.errors import ConfigError, InputRejected
+from companion.types import AttitudeSetpoint, FlightMode, JointMode
+from sim.gripper import SceneObject
+from sim.plant import Scene
+from sim.trials import draw_trial, trial_config, trial_scene, trial_world
+from sim.world import SimWorld
+
+CFG = load_vehicle()
+SCENE = Scene(objects=(SceneObject(kind="lying", centre_enu_m=(1.5, 0.0, 0.03), radius_m=0.03, length_m=0.12,
+                                   mass_kg=0.2),))
+TICK_S = 0.01
+ARM_S = (0.5, 0.57, 0.5)  # each trial arms at its own time
+HOLD_S, LAND_S, END_S = 2.4, 3.2, 4.5
+
+
+def companion_tick(lane, trial: int, t: float, last_frame: dict) -> None:
+    """What a companion does with one trial's world at a 100 Hz tick: forward each new mocap frame,
+    arm, stream attitude setpoints, enter offboard, then ask for HOLD and LAND."""
+    c = lane.commander
+    pose = lane.mocap()
+    if pose is not None and pose.frame_number != last_frame.get(trial):
+        last_frame[trial] = pose.frame_number
+        c.external_pose(pose)
+    arm = ARM_S[trial]
+    if abs(t - arm) < 1e-9:
+        c.arm()
+    if arm < t < HOLD_S:
+        thrust = 0.0 if t < arm + 0.1 else 0.47 + 0.01 * trial if t < arm + 1.0 else 0.4
+        yaw = 0.1 * trial
+        c.offboard_setpoint(AttitudeSetpoint(frames.euler_zyx_to_quat(np.array([0.02, -0.01, yaw])), thrust))
+    if abs(t - (arm + 0.05)) < 1e-9:
+        c.set_mode(FlightMode.OFFBOARD)
+    if abs(t - HOLD_S) < 1e-9:
+        c.set_mode(FlightMode.HOLD)
+    if abs(t - LAND_S) < 1e-9:
+        c.land()
+    if abs(t - 1.0) < 1e-9:
+        lane.set_joint_goal(JointMode.POSITION, np.array([0.1 * trial, 1.5]))
+        lane.set_spool_duty(0.3 if trial == 2 else 0.0)
+
+
+def test_each_trial_of_a_batch_world_flies_as_its_own_world():
+    conds = [draw_trial(CFG, SCENE, seed, window_s=(0.0, 2.0)) for seed in (4, 5, 6)]
+    batch = SimWorld([trial_config(CFG, c) for c in conds], [trial_scene(SCENE, c) for c in conds],
+                     seed=[c.seed for c in conds], truth=[c.truth for c in conds], batch_shape=(3,))
+    batch.dropouts_after_arming_s = [c.dropouts_s for c in conds]
+    singles = [trial_world(CFG, SCENE, c) for c in conds]
+    frames_seen: dict = {}
+    single_frames = [dict() for _ in conds]
+    for k in range(1, int(round(END_S / TICK_S)) + 1):
+        t = k * TICK_S
+        batch.step_to(t)
+        for i, world in enumerate(singles):
+            world.step_to(t)
+            companion_tick(batch.lane(i), i, t, frames_seen)
+            companion_tick(world.lane(), i, t, single_frames[i])
+            mine, theirs = batch.lane(i), world.lane()
+            assert mine.commander.mode is theirs.commander.mode and mine.commander.armed == theirs.commander.armed
+            np.testing.assert_allclose(batch.plant.chi[i], world.plant.chi, rtol=0.0, atol=1e-9)
+            pose, pose_single = mine.mocap(), theirs.mocap()
+            assert (pose is None) == (pose_single is None)
+            if pose is not None:
+                assert pose.frame_number == pose_single.frame_number
+    for i, world in enumerate(singles):
+        tel, tel_single = batch.lane(i).telemetry(), world.telemetry()
+        np.testing.assert_allclose(tel.q_wxyz, tel_single.q_wxyz, rtol=0.0, atol=1e-9)
+        assert tel.in_air == tel_single.in_air and tel.armed == tel_single.armed
+        assert batch.commanders[i].events == world.commander.events
+        np.testing.assert_allclose(batch.estimator.pos_enu_m[i], world.estimator.pos_enu_m, rtol=0.0, atol=1e-9)
+        assert batch.lane(i).joint_state().alpha_rad.tolist() == world.joint_state().alpha_rad.tolist()
+        assert batch.lane(i).spool_state().spool_angle_rad == pytest.approx(world.spool_state().spool_angle_rad, abs=1e-12)
+    events = [[what for _, what in world.commander.events] for world in singles]
+    assert all("armed" in e and "mode offboard -> hold" in e and "mode hold -> land" in e for e in events)
+    assert max(batch.plant.chi[:, 2]) > 0.8  # they flew
+    assert list(batch.mocap_sensor.frames_lost) == [w.mocap_sensor.frames_lost for w in singles]
+
+
+def test_a_batch_world_says_what_it_shares_and_what_it_does_not():
+    batch = SimWorld(CFG, Scene(), seed=3, batch_shape=(2,))
+    with pytest.raises(ConfigError, match="commanders"):
+        batch.commander
+    with pytest.raises(ConfigError, match="lanes"):
+        batch.lane()
+    batch.lane(0).set_joint_goal(JointMode.POSITION, np.array([0.0, 1.0]))
+    with pytest.raises(InputRejected, match="share one joint mode"):
+        batch.lane(1).set_joint_goal(JointMode.CURRENT, np.array([0.0, 0.0]))
+    with pytest.raises(ConfigError, match="one per trial"):
+        SimWorld([CFG, CFG, CFG], Scene(), batch_shape=(2,))
