@@ -79,7 +79,8 @@ class MocapSensor:
                                       q_wxyz=np.full(shape + (4,), np.nan), tracking_valid=np.zeros(shape, dtype=bool),
                                       latency_s=np.full(shape, 0.0 if not enabled else self.latency_s),
                                       frame_number=np.full(shape, -1))
-        self._forced: list[tuple] = []
+        self._forced: list = []
+        self._taken: tuple[float, int] | None = None  # (instant, frames captured) of a batch's last take
         self.frames_captured = 0
         self.frames_lost = np.zeros(shape, dtype=int) if shape else 0
 
@@ -199,6 +200,9 @@ class MocapSensor:
             while queue and queue[0].t_s + queue[0].latency_s <= t:
                 self._latest = queue.popleft()
             return
+        if self._taken == (t, self.frames_captured):  # the batch's every lane asks at one instant
+            return
+        self._taken = (t, self.frames_captured)
         latest = self._latest
         for frame in queue:  # in capture order: a newer frame a trial sees replaces an older one
             seen = frame.tracking_valid & (frame.t_s + frame.latency_s <= t)
