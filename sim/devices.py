@@ -52,6 +52,60 @@ class LockstepClock:
         await asyncio.sleep(0)
 
 
+class BatchLockstep:
+    """Virtual time for the trials of a world of a batch flown side by side, each by its own
+    session on one event loop. A trial's clock (:meth:`clock`) waits in ``sleep_until`` until
+    every trial still flying waits too; the world then steps to the nearest deadline and wakes
+    the trials whose deadline it reached, in trial order: each trial's clock keeps the times a
+    :class:`LockstepClock` of its own world would."""
+
+    def __init__(self, world: SimWorld):
+        self.world = world
+        self._waiting: dict[int, tuple[float, asyncio.Future]] = {}
+        self._flying = set(range(world.batch_shape[0]))
+
+    def clock(self, trial: int) -> "TrialClock":
+        return TrialClock(self, trial)
+
+    async def sleep_until(self, trial: int, deadline_s: float) -> None:
+        future = asyncio.get_running_loop().create_future()
+        self._waiting[trial] = (deadline_s, future)
+        self._advance()
+        await future
+
+    def finished(self, trial: int) -> None:
+        """Trial ``trial`` flies no more: the others no longer wait for it."""
+        self._flying.discard(trial)
+        self._waiting.pop(trial, None)
+        self._advance()
+
+    def _advance(self) -> None:
+        waiting = self._waiting
+        if not waiting or len(waiting) < len(self._flying):
+            return
+        world = self.world
+        world.step_to(min(deadline for deadline, _ in waiting.values()))
+        reached = world.t_s + 0.5 * world.physics_dt_s  # as far as step_to goes for a deadline
+        for trial in sorted(waiting):
+            deadline, future = waiting[trial]
+            if deadline <= reached:
+                del waiting[trial]
+                future.set_result(None)
+
+
+class TrialClock:
+    """One trial's clock of a :class:`BatchLockstep`."""
+
+    def __init__(self, lockstep: BatchLockstep, trial: int):
+        self._lockstep, self.trial = lockstep, trial
+
+    def now_s(self) -> float:
+        return self._lockstep.world.t_s
+
+    async def sleep_until(self, deadline_s: float) -> None:
+        await self._lockstep.sleep_until(self.trial, deadline_s)
+
+
 class PacedClock(LockstepClock):
     """Lockstep physics held to wall-clock pace (``--realtime``)."""
 
@@ -188,7 +242,7 @@ class SimArm:
     async def close(self) -> None:
         if self._running:
             # like the driver: hold the present position rather than go limp in the air
-            self._world.set_joint_goal(JointMode.POSITION, self._world.plant.servo_angle_rad)
+            self._world.set_joint_goal(JointMode.POSITION, self._world.servo_angle_rad)
         self._running = False
 
     def submit(self, command: JointCommand) -> None:

@@ -311,9 +311,16 @@ class Plant:
         self._thrust_cmd = [clip(v, 0.0, 1.0) * f_max for v, f_max in
                             zip(_finite("motor outputs", outputs, self.batch_shape, 4), self.rotor_thrust_max_n)]
 
-    def set_joint_goal(self, mode: JointMode, value) -> None:
-        """Current mode: goal currents (..., 2), A; position mode: goal angles (..., 2), rad."""
-        mode = JointMode(mode)
+    def set_joint_goal(self, mode, value) -> None:
+        """Current mode: goal currents (..., 2), A; position mode: goal angles (..., 2), rad.
+        ``mode`` is one ``JointMode``, or for a batch one per trial (an array of their values)."""
+        if np.ndim(mode) and self.batch_shape:
+            modes = np.broadcast_to(np.asarray([JointMode(m).value for m in np.ravel(mode)]).reshape(np.shape(mode)),
+                                    self.batch_shape)
+            current = modes == JointMode.CURRENT.value
+            mode = JointMode.CURRENT if current.all() else JointMode.POSITION if not current.any() else current
+        else:
+            mode = JointMode(mode)
         self._joint_goal = _finite("joint goal", value, self.batch_shape, 2)
         self._joint_mode = mode
 
@@ -589,12 +596,15 @@ class Plant:
         servo_angles = self._servo_angles(ops, (a1, a2))
         for alpha, servo, rate, goal, (lo, hi) in ((a1, servo_angles[0], da1, self._joint_goal[0], j.alpha1_limits_rad),
                                                    (a2, servo_angles[1], da2, self._joint_goal[1], j.alpha2_limits_rad)):
-            if self._joint_mode is JointMode.CURRENT:
+            mode = self._joint_mode  # one for all trials, or a batch's mask of those in current mode
+            if mode is not JointMode.POSITION:
                 demand = kt * ops.clip(goal, -j.current_limit_a, j.current_limit_a)
-                motor = ops.clip(demand, -stall * (1.0 + rate / w0), stall * (1.0 - rate / w0))
-            else:  # the servo closes its loop on its own encoder, at the output shaft
+                current_motor = ops.clip(demand, -stall * (1.0 + rate / w0), stall * (1.0 - rate / w0))
+            if mode is not JointMode.CURRENT:  # the servo closes its loop on its own encoder, at the output shaft
                 duty = ops.clip(POSITION_DUTY_PER_RAD * (goal - servo), -1.0, 1.0)
-                motor = stall * (duty - rate / w0)
+                position_motor = stall * (duty - rate / w0)
+            motor = current_motor if mode is JointMode.CURRENT else position_motor if mode is JointMode.POSITION \
+                else np.where(mode, current_motor, position_motor)
             torque = motor - j.viscous_friction_nm_s * rate
             if ops.any((alpha > hi) | (alpha < lo)):  # an end stop
                 over, under = ops.pos(alpha - hi), ops.pos(lo - alpha)

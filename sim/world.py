@@ -39,7 +39,7 @@ import numpy as np
 
 from companion import frames
 from companion.config import VehicleConfig
-from companion.errors import ConfigError, InputRejected
+from companion.errors import ConfigError
 from companion.types import (
     ActuatorSetpoint,
     AttitudeSetpoint,
@@ -350,9 +350,10 @@ class SimWorld:
         self._imu: ImuSample | None = None
         self._step_index = 0
         # what the joints were last told (the plant starts holding its initial angles)
+        # (a batch's: each trial's mode value, and its goal)
         start_alpha = np.array(scenes[0].start_alpha_rad, dtype=float)
-        self.joint_goal: tuple[JointMode, np.ndarray] = (JointMode.POSITION,
-                                                         np.broadcast_to(start_alpha, shape + (2,)).copy())
+        self.joint_goal: tuple = (JointMode.POSITION if not shape else np.full(shape, JointMode.POSITION.value),
+                                  np.broadcast_to(start_alpha, shape + (2,)).copy())
         self._spool_duty = np.zeros(shape)
         self.mocap_sensor.record(0.0, self.plant.frame_centre_enu_m, self.plant.q_wxyz)
         # (start, end) after the first arming, per trial of a batch
@@ -502,6 +503,10 @@ class SimWorld:
     def set_joint_goal(self, mode: JointMode, value: np.ndarray) -> None:
         self._lanes[0].set_joint_goal(mode, value)
 
+    @property
+    def servo_angle_rad(self) -> np.ndarray:
+        return self._lanes[0].servo_angle_rad
+
     def joint_state(self) -> JointState:
         return self._lanes[0].joint_state()
 
@@ -510,6 +515,9 @@ class SimWorld:
 
     def spool_state(self) -> SpoolState:
         return self._lanes[0].spool_state()
+
+    def grasp_truth(self) -> dict:
+        return self._lanes[0].grasp_truth()
 
 
 def _one_per_trial(name: str, value, count: int, shape: tuple[int, ...]) -> list:
@@ -592,6 +600,8 @@ class Lane:
         self.world.queued(self.trial, arrival_s)
 
     def step_to(self, t_s: float) -> None:
+        if self.trial is not None:
+            raise ConfigError("a batch's trials move on together: through sim.devices.BatchLockstep, not one lane")
         self.world.step_to(t_s)
 
     # --- readings -----------------------------------------------------------------------------
@@ -639,13 +649,15 @@ class Lane:
             w.plant.set_joint_goal(mode, goal)
             w.joint_goal = (mode, goal)
             return
-        if mode is not w.joint_goal[0] and w.batch_shape[0] > 1:
-            raise InputRejected(f"joint mode {mode.value}: the trials of a batch share one joint mode "
-                                f"({w.joint_goal[0].value})")
-        goals = w.joint_goal[1].copy()
-        goals[self.trial] = goal
-        w.plant.set_joint_goal(mode, goals)
-        w.joint_goal = (mode, goals)
+        modes, goals = w.joint_goal[0].copy(), w.joint_goal[1].copy()
+        modes[self.trial], goals[self.trial] = mode.value, goal
+        w.plant.set_joint_goal(modes, goals)
+        w.joint_goal = (modes, goals)
+
+    @property
+    def servo_angle_rad(self) -> np.ndarray:
+        """Where the servos' output shafts are (their encoders, before counts)."""
+        return self._row(self.world.plant.servo_angle_rad).copy()
 
     def joint_state(self) -> JointState:
         p = self.world.plant
@@ -660,6 +672,18 @@ class Lane:
             return
         w._spool_duty[self.trial] = float(duty)
         w.plant.set_spool_duty(w._spool_duty)
+
+    def grasp_truth(self) -> dict:
+        """What the simulator knows of the grasp and the band switch cannot tell: whether the
+        object was really held, where along the band it triggered, where it landed once released."""
+        plant = self.world.plant
+        mine = None if self.trial is None else (self.trial,)
+        kinds = {kind for _, kind, detail in plant.events if mine is None or detail.get("trial") == mine}
+        offset = float(self._row(np.asarray(plant.gripper.trigger_offset_m)))
+        landed = np.asarray(self._row(plant.landed_enu_m), dtype=float)
+        return {"held": "closed_holding" in kinds, "broke_away": "broke_away" in kinds,
+                "offset_mm": round(1000.0 * offset, 1) if np.isfinite(offset) else None,
+                "object_landed_enu_m": landed.round(3).tolist() if np.all(np.isfinite(landed)) else None}
 
     def spool_state(self) -> SpoolState:
         s = self.world.plant.spool

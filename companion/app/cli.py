@@ -18,7 +18,7 @@ from companion.errors import AerograspError, ConfigError, field_error
 
 BACKENDS = ("auto", "sim", "emulated", "hardware")
 CONTROLLERS = ("adaptive", "asmc", "pid")
-SWEEP_ENGINES = ("processes", "dask")
+SWEEP_ENGINES = ("processes", "batched", "dask")
 
 
 SEED_MAX = 2**32 - 1  # the simulator's generators take any non-negative integer; 32 bits is plenty and stays printable
@@ -59,7 +59,9 @@ def _add_endpoint_options(p: argparse.ArgumentParser) -> None:
 def _add_engine_options(p: argparse.ArgumentParser) -> None:
     """Where ``sweep``'s trials fly (``tune``'s evaluations are sweeps)."""
     p.add_argument("--engine", choices=SWEEP_ENGINES,
-                   help="processes (default: local worker processes) or dask (a local cluster on loopback, or --dask)")
+                   help="processes (default: local worker processes, each flying its trials one at a time), batched "
+                        "(each worker flies its trials side by side in one simulated world) or dask (a local cluster "
+                        "on loopback, or --dask)")
     p.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://scheduler.example:8786")
     p.add_argument("--workers", type=int, help="local worker processes (default: this computer's cores)")
 

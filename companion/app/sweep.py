@@ -65,6 +65,9 @@ from missions import Mission
 WILSON_Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 CHUNKS_PER_WORKER = 64  # many small chunks per worker keep the progress bar moving and every worker busy to the end
 MAX_TRIALS = 100_000
+# the batched engine's largest batch: the world's cost per trial falls with its size (benchmarks/
+# world_speed.py), and a chunk is what a Ctrl-C loses and the journal keeps at once
+BATCH_TRIALS_MAX = 200
 WORKERS_PER_CORE_MAX = 4  # more local workers than this per core only queue for the CPU and fill the memory
 DASK_SCHEME = "tcp://"
 DASK_CONNECT_TIMEOUT_S = 10.0  # ASM: a scheduler on the lab network answers well within this
@@ -179,25 +182,60 @@ def fly_trial(plan: SweepPlan, controller: str, index: int) -> dict:
     from companion.app.wiring import trial_backend, trial_conditions
 
     cfg, mission = plan.vehicle_for(controller), plan.mission
-    seed = trial_seed(plan.seed, index)
-    conditions = trial_conditions(cfg, mission, seed, plan.truth)
-    truth = conditions.summary(cfg)
+    conditions = trial_conditions(cfg, mission, trial_seed(plan.seed, index), plan.truth)
     try:
         backend = trial_backend(cfg, mission, conditions)
         result = asyncio.run(FlightSession(cfg, mission, backend.ports, controller=controller).run())
     except Exception as exc:  # a trial that cannot fly is counted with its error, and the sweep goes on
-        return trial_record(controller=controller, index=index, seed=seed, outcome=f"error: {exc}", outcome_kind=None,
-                            outcome_fault=None, grasp={}, rms={}, sim_time_s=math.nan, truth=truth, mission=mission,
-                            error=f"{type(exc).__name__}: {exc}")
-    return trial_record(controller=controller, index=index, seed=seed, outcome=result.outcome,
-                        outcome_kind=result.outcome_kind, outcome_fault=result.outcome_fault,
-                        grasp={**result.grasp, **backend.grasp_truth()}, rms=result.rms, sim_time_s=result.sim_time_s,
-                        truth=truth, mission=mission, saturated_fraction=result.saturated_fraction)
+        return _flown(plan, controller, index, conditions, exc, None)
+    return _flown(plan, controller, index, conditions, result, backend)
 
 
 def fly_chunk(plan: SweepPlan, controller: str, indices: Sequence[int]) -> list[dict]:
     """A worker's task: several trials, one after another."""
     return [fly_trial(plan, controller, index) for index in indices]
+
+
+def fly_batch(plan: SweepPlan, controller: str, indices: Sequence[int]) -> list[dict]:
+    """A worker's task on the batched engine: several trials side by side, in one world of a
+    batch, each flown by its own session on one event loop (``wiring.trial_batch``)."""
+    from companion.app.wiring import trial_batch, trial_conditions
+
+    cfg, mission = plan.vehicle_for(controller), plan.mission
+    conditions = [trial_conditions(cfg, mission, trial_seed(plan.seed, index), plan.truth) for index in indices]
+    try:
+        batch = trial_batch(cfg, mission, conditions)
+    except Exception as exc:
+        return [_flown(plan, controller, index, cond, exc, None) for index, cond in zip(indices, conditions)]
+
+    async def fly(trial: int, backend):
+        try:
+            return await FlightSession(cfg, mission, backend.ports, controller=controller).run()
+        except Exception as exc:  # this trial's error; the others fly on
+            return exc
+        finally:
+            batch.lockstep.finished(trial)
+
+    async def side_by_side():
+        return await asyncio.gather(*(fly(k, backend) for k, backend in enumerate(batch.backends)))
+
+    results = asyncio.run(side_by_side())
+    return [_flown(plan, controller, index, cond, result, backend)
+            for index, cond, result, backend in zip(indices, conditions, results, batch.backends)]
+
+
+def _flown(plan: SweepPlan, controller: str, index: int, conditions, result, backend) -> dict:
+    """The record of a trial flown to ``result`` (a ``RunResult``, or the exception it failed with)."""
+    cfg, mission = plan.vehicle_for(controller), plan.mission
+    truth = conditions.summary(cfg)
+    if isinstance(result, Exception):
+        return trial_record(controller=controller, index=index, seed=conditions.seed, outcome=f"error: {result}",
+                            outcome_kind=None, outcome_fault=None, grasp={}, rms={}, sim_time_s=math.nan, truth=truth,
+                            mission=mission, error=f"{type(result).__name__}: {result}")
+    return trial_record(controller=controller, index=index, seed=conditions.seed, outcome=result.outcome,
+                        outcome_kind=result.outcome_kind, outcome_fault=result.outcome_fault,
+                        grasp={**result.grasp, **backend.grasp_truth()}, rms=result.rms, sim_time_s=result.sim_time_s,
+                        truth=truth, mission=mission, saturated_fraction=result.saturated_fraction)
 
 
 def chunks(indices: Sequence[int], workers: int) -> list[tuple[int, ...]]:
@@ -363,14 +401,18 @@ class ProcessEngine:
     """Chunks on ``workers`` local processes (spawned: each starts from a clean interpreter)."""
 
     name = "processes"
+    task = staticmethod(fly_chunk)
 
     def __init__(self, workers: int):
         self.workers = workers
         self.address = None
         self._pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_ignore_sigint)
 
+    def chunks(self, indices: Sequence[int]) -> list[tuple[int, ...]]:
+        return chunks(indices, self.workers)
+
     def run(self, plan: SweepPlan, controller: str, work: Sequence[Sequence[int]]) -> Iterator[list[dict]]:
-        yield from self._pool.imap_unordered(functools.partial(fly_chunk, plan, controller), work)
+        yield from self._pool.imap_unordered(functools.partial(self.task, plan, controller), work)
 
     def close(self, interrupted: bool = False) -> None:
         if interrupted:
@@ -378,6 +420,20 @@ class ProcessEngine:
         else:
             self._pool.close()
         self._pool.join()
+
+
+class BatchedEngine(ProcessEngine):
+    """Chunks of up to ``BATCH_TRIALS_MAX`` trials, each flown side by side in one world of a
+    batch (:func:`fly_batch`), on ``workers`` local processes."""
+
+    name = "batched"
+    task = staticmethod(fly_batch)
+
+    def chunks(self, indices: Sequence[int]) -> list[tuple[int, ...]]:
+        indices = tuple(indices)
+        count = max(min(len(indices), self.workers), math.ceil(len(indices) / BATCH_TRIALS_MAX), 1)
+        bounds = np.linspace(0, len(indices), count + 1).round().astype(int)
+        return [indices[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
 class DaskEngine:
@@ -440,6 +496,9 @@ class DaskEngine:
             raise ConfigError(f"--dask = {address!r}: worker {worker} flies other code (flight code {code}, this "
                               f"computer's {flight_code_sha()}); every worker must run the same copy of aerograsp")
 
+    def chunks(self, indices: Sequence[int]) -> list[tuple[int, ...]]:
+        return chunks(indices, self.workers)
+
     def run(self, plan: SweepPlan, controller: str, work: Sequence[Sequence[int]]) -> Iterator[list[dict]]:
         from dask.distributed import as_completed
 
@@ -475,15 +534,15 @@ def dask_address(flag: str, value: str) -> str:
     return text
 
 
-ENGINES = {"processes": ProcessEngine, "dask": DaskEngine}
+ENGINES = {"batched": BatchedEngine, "processes": ProcessEngine, "dask": DaskEngine}
 
 
 def open_engine(name: str, workers: int | None, address: str | None = None):
     """``workers`` local processes (None: this computer's cores); a Dask ``address``: its own."""
     if name not in ENGINES:
         raise field_error("--engine", name, f"must be one of {', '.join(ENGINES)}")
-    if name == "processes":
-        return ProcessEngine(workers or default_workers())
+    if name in ("batched", "processes"):
+        return ENGINES[name](workers or default_workers())
     return DaskEngine(workers or (default_workers() if address is None else None), address)
 
 
@@ -524,7 +583,7 @@ def run_sweep(plan: SweepPlan, engine, progress: Progress | None = None, journal
         known = journal.done(controller) if journal is not None else {}
         records = [known[k] for k in range(plan.trials) if k in known]
         resumed += len(records)
-        work = chunks([k for k in range(plan.trials) if k not in known], engine.workers)
+        work = engine.chunks([k for k in range(plan.trials) if k not in known])
         if progress is not None:
             progress(controller, len(records), sum(r["success"] for r in records), plan.trials)
         for done in engine.run(plan, controller, work) if work else ():

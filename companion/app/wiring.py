@@ -13,7 +13,7 @@ import logging
 import os
 import sys
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -54,15 +54,7 @@ class Backend:
         """What the simulator knows of the grasp and the band switch cannot tell: whether the
         object was really held, where along the band it triggered, where it landed once
         released. Empty off the simulator."""
-        if self.world is None:
-            return {}
-        plant = self.world.plant
-        kinds = [kind for _, kind, _ in plant.events]
-        offset = float(plant.gripper.trigger_offset_m)
-        landed = np.asarray(plant.landed_enu_m, dtype=float)
-        return {"held": "closed_holding" in kinds, "broke_away": "broke_away" in kinds,
-                "offset_mm": round(1000.0 * offset, 1) if np.isfinite(offset) else None,
-                "object_landed_enu_m": landed.round(3).tolist() if np.all(np.isfinite(landed)) else None}
+        return self.world.grasp_truth() if self.world is not None else {}
 
 
 def scene_for(mission) -> Any:
@@ -111,6 +103,41 @@ def trial_backend(cfg: VehicleConfig, mission, conditions, realtime: bool = Fals
 
     world = trial_world(cfg, scene_for(mission), conditions)
     return sim_backend(cfg, mission, conditions.seed, realtime, world=world)
+
+
+@dataclass
+class TrialBatch:
+    """Randomized trials flown side by side in one world of a batch: one backend per trial (its
+    ``world`` that trial's lane), all on one ``lockstep``, whose sessions share one event loop."""
+
+    backends: list[Backend]
+    lockstep: Any
+
+
+def trial_batch(cfg: VehicleConfig, mission, conditions: Sequence) -> TrialBatch:
+    """The in-process simulator flying several randomized trials (:func:`trial_conditions`) at once."""
+    from sim.devices import BatchLockstep, SimArm, SimFlightLink, SimPoseSource, SimSpool
+    from sim.trials import trial_config, trial_scene
+    from sim.world import SimWorld
+
+    scene = scene_for(mission)
+    world = SimWorld([trial_config(cfg, c) for c in conditions], [trial_scene(scene, c) for c in conditions],
+                     seed=[c.seed for c in conditions], truth=[c.truth for c in conditions],
+                     batch_shape=(len(conditions),))
+    world.dropouts_after_arming_s = [c.dropouts_s for c in conditions]
+    lockstep = BatchLockstep(world)
+    backends = []
+    for k, cond in enumerate(conditions):
+        lane = world.lane(k)
+        ports = Ports(clock=lockstep.clock(k), pose=SimPoseSource(lane), flight=SimFlightLink(lane), arm=SimArm(lane),
+                      spool=SimSpool(lane))
+        backends.append(Backend("sim", ports, truth=functools.partial(_true_state, world, k), world=lane,
+                                vehicle_truth=cond.truth))
+    return TrialBatch(backends, lockstep)
+
+
+def _true_state(world, trial: int) -> tuple[np.ndarray, np.ndarray]:
+    return world.plant.chi[trial], world.plant.dchi[trial]
 
 
 CONTROL_SWITCH_INTERVAL_S = 0.0005  # ASM: a tenth of the 200 Hz period

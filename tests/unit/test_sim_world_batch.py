@@ -8,7 +8,7 @@ import pytest
 
 from companion import frames
 from companion.config import load_vehicle
-from companion.errors import ConfigError, InputRejected
+from companion.errors import ConfigError
 from companion.types import AttitudeSetpoint, FlightMode, JointMode
 from sim.gripper import SceneObject
 from sim.plant import Scene
@@ -91,8 +91,21 @@ def test_a_batch_world_says_what_it_shares_and_what_it_does_not():
         batch.commander
     with pytest.raises(ConfigError, match="lanes"):
         batch.lane()
-    batch.lane(0).set_joint_goal(JointMode.POSITION, np.array([0.0, 1.0]))
-    with pytest.raises(InputRejected, match="share one joint mode"):
-        batch.lane(1).set_joint_goal(JointMode.CURRENT, np.array([0.0, 0.0]))
     with pytest.raises(ConfigError, match="one per trial"):
         SimWorld([CFG, CFG, CFG], Scene(), batch_shape=(2,))
+
+
+def test_the_trials_of_a_batch_world_drive_their_joints_each_in_its_own_mode():
+    batch = SimWorld(CFG, Scene(), seed=[7, 8], batch_shape=(2,))
+    singles = [SimWorld(CFG, Scene(), seed=seed) for seed in (7, 8)]
+    goals = [(JointMode.CURRENT, np.array([0.2, -0.1])), (JointMode.POSITION, np.array([0.3, 1.2]))]
+    for i, (mode, goal) in enumerate(goals):
+        batch.lane(i).set_joint_goal(mode, goal)
+        singles[i].set_joint_goal(mode, goal)
+    batch.step_to(0.3)
+    for i, world in enumerate(singles):
+        world.step_to(0.3)
+        mine, theirs = batch.lane(i).joint_state(), world.joint_state()
+        np.testing.assert_allclose(mine.current_a, theirs.current_a, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(batch.plant.chi[i], world.plant.chi, rtol=0.0, atol=1e-12)
+    assert batch.lane(0).joint_state().current_a[0] == pytest.approx(0.2, abs=1e-9)  # current mode holds its current

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from companion.app import sweep
-from companion.app.sweep import JOURNAL_FILE, SweepJournal, SweepPlan, run_sweep, trial_record, trial_seed
+from companion.app.sweep import JOURNAL_FILE, SweepJournal, SweepPlan, chunks, run_sweep, trial_record, trial_seed
 from companion.config import load_vehicle, with_changes
 from companion.errors import ConfigError
 from companion.runtime.flightlog import dumps_json_safe
@@ -34,6 +34,9 @@ class ScriptedEngine:
         self.workers = workers
         self.flown: list[tuple[str, int]] = []
         self._stop_after = stop_after
+
+    def chunks(self, indices):
+        return chunks(indices, self.workers)
 
     def run(self, plan, controller, work):
         for n, chunk in enumerate(work):
