@@ -565,6 +565,11 @@ class Plant:
             feet.append((ox, oy, oz, x + ox, y + oy, z + oz))
         if self._anchors is None:
             self._anchors = [(px, py) for _, _, _, px, py, _ in feet]
+        elif self.batch_shape and not np.all(self._on_ground):
+            # a trial none of whose feet touched last step starts its springs here, as a lone trial does
+            fresh = ~self._on_ground
+            self._anchors = [(np.where(fresh, px, ax), np.where(fresh, py, ay))
+                             for (_, _, _, px, py, _), (ax, ay) in zip(feet, self._anchors)]
         sfx = sfy = sfz = stx = sty = stz = 0.0
         on_ground = None
         anchors = []

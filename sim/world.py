@@ -53,6 +53,7 @@ from companion.types import (
     SpoolState,
     VehicleTelemetry,
 )
+from companion.validation import require_finite_array
 
 from .autopilot import Demand, DemandKind, Px4StandIn
 from .plant import Plant, Scene
@@ -355,6 +356,7 @@ class SimWorld:
         self.joint_goal: tuple = (JointMode.POSITION if not shape else np.full(shape, JointMode.POSITION.value),
                                   np.broadcast_to(start_alpha, shape + (2,)).copy())
         self._spool_duty = np.zeros(shape)
+        self.commands_changed = False  # a batch's joint goals or spool duties, given since the plant last took them
         self.mocap_sensor.record(0.0, self.plant.frame_centre_enu_m, self.plant.q_wxyz)
         # (start, end) after the first arming, per trial of a batch
         self.dropouts_after_arming_s: tuple[tuple[float, float], ...] | list = () if not shape else [()] * count
@@ -404,8 +406,12 @@ class SimWorld:
         """Advance in whole physics steps until the world time reaches ``t_s`` (never past it by a step)."""
         plant = self.plant
         batch = bool(self.batch_shape)
-        if batch:  # poses a command took in since the last step are fused before the world moves on
+        if batch:  # what the trials were told since the last step reaches the plant before it moves on
             self.flush_vision()
+            if self.commands_changed:
+                plant.set_joint_goal(*self.joint_goal)
+                plant.set_spool_duty(self._spool_duty)
+                self.commands_changed = False
         while plant.t_s + 0.5 * self.physics_dt_s < t_s:
             if self._step_index % AUTOPILOT_DIVIDER == 0:
                 plant.set_motor_outputs(self._motor_outputs(AUTOPILOT_DIVIDER * self.physics_dt_s))
@@ -649,10 +655,10 @@ class Lane:
             w.plant.set_joint_goal(mode, goal)
             w.joint_goal = (mode, goal)
             return
-        modes, goals = w.joint_goal[0].copy(), w.joint_goal[1].copy()
+        require_finite_array("joint goal", goal)
+        modes, goals = w.joint_goal
         modes[self.trial], goals[self.trial] = mode.value, goal
-        w.plant.set_joint_goal(modes, goals)
-        w.joint_goal = (modes, goals)
+        w.commands_changed = True  # the plant takes every trial's at once, before the world's next step
 
     @property
     def servo_angle_rad(self) -> np.ndarray:
@@ -671,7 +677,7 @@ class Lane:
             w.plant.set_spool_duty(float(duty))
             return
         w._spool_duty[self.trial] = float(duty)
-        w.plant.set_spool_duty(w._spool_duty)
+        w.commands_changed = True
 
     def grasp_truth(self) -> dict:
         """What the simulator knows of the grasp and the band switch cannot tell: whether the

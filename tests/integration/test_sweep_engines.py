@@ -1,6 +1,7 @@
 """``aerograsp sweep`` end to end, on the short hover mission (CI's budget): the same trials on
 one local worker process and on a two-worker Dask cluster on loopback give exactly the same
-per-trial results, ``aerograsp run --trial SEED`` flies a trial alone to the same result with
+per-trial results, the batched engine (the trials side by side in one world) the same flights
+to the rounding of its arrays, ``aerograsp run --trial SEED`` flies a trial alone to the same result with
 its log and figures, the same sweep again flies only its new trials, and Ctrl-C stops a sweep at
 once, keeping the trials that finished. (The grasp and the tray are judged by
 ``tests/unit/test_sweep.py``; the README's sweeps fly pick-and-place.)"""
@@ -25,13 +26,13 @@ from companion.core.metrics import DOF_KEYS
 HOVER = Path(__file__).parent.parent / "data" / "hover.toml"
 TRIALS = 3
 SWEEP_ARGS = ["sweep", str(HOVER), "--trials", str(TRIALS), "--controllers", "pid", "--seed", "11", "--quiet"]
-WORKERS = {"processes": "1", "dask": "2"}  # one worker flies every trial in turn, two share them
+WORKERS = {"processes": "1", "dask": "2", "batched": "1"}  # one worker flies every trial in turn, two share them
 
 
 @pytest.fixture(scope="module")
 def sweeps(tmp_path_factory):
     out = {}
-    for engine in ("processes", "dask"):
+    for engine in ("processes", "dask", "batched"):
         base = tmp_path_factory.mktemp(engine)
         code = main([*SWEEP_ARGS, "--engine", engine, "--workers", WORKERS[engine], "--out", str(base / "sweep"),
                      "--json", str(base / "sweep.json")])
@@ -68,6 +69,19 @@ def test_one_process_and_a_loopback_dask_cluster_agree_trial_by_trial(sweeps):
     assert by_dask["engine"] == "dask" and by_dask["dask_address"].startswith("tcp://127.0.0.1:")
     assert by_dask["trials"] == by_processes["trials"]  # every figure of every trial, exactly
     assert by_dask["controllers"] == by_processes["controllers"]
+
+
+def test_the_batched_engine_flies_the_same_trials_side_by_side(sweeps):
+    """One world of the three trials, each flown by its own session: the same outcome, the same
+    ticks, the same grasp and release instants and the same draws; the RMS figures differ only
+    by the rounding of the batch's numpy arrays against one trial's Python floats (README)."""
+    by_processes, _ = sweeps["processes"]
+    batched, _ = sweeps["batched"]
+    assert (batched["engine"], batched["workers"]) == ("batched", 1)
+    for mine, theirs in zip(batched["trials"], by_processes["trials"], strict=True):
+        assert {k: v for k, v in mine.items() if k != "rms"} == {k: v for k, v in theirs.items() if k != "rms"}
+        for key in DOF_KEYS:  # above: outcome, sim_time_s, grasp_t_s, released_t_s, held, truth …
+            assert mine["rms"][key] == pytest.approx(theirs["rms"][key], rel=1e-6, abs=1e-12)
 
 
 def test_run_trial_flies_a_sweep_trial_alone_to_the_same_result(sweeps, tmp_path):

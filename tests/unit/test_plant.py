@@ -397,6 +397,33 @@ def test_a_batch_of_different_vehicles_in_gusts_flies_as_each_vehicle_alone():
     assert np.ptp(batch[:, Chi.ROLL]) > 0.1  # the trials differ
 
 
+def test_a_trial_touches_down_in_a_batch_as_alone_while_another_stays_on_the_floor():
+    """The feet's friction springs start where a trial's feet first touch, whatever the other
+    trials of the batch do meanwhile."""
+    def drive(plant: Plant, trials) -> None:
+        plant.set_rotor_thrust_cmd(_thrusts(plant, trials, [1.1, 0.5]))  # the first hops, the second stays put
+        plant.step(300)
+        plant.set_rotor_thrust_cmd(_thrusts(plant, trials, [0.85, 0.5]))  # and comes down again, drifting
+        plant.step(1200)
+
+    scene = Scene(start_alpha_rad=HANGING)  # the whole COM under the rotors: it lifts and lands upright
+    batch = Plant(CALM, scene, batch_shape=(2,))
+    drive(batch, (0, 1))
+    for k in range(2):
+        single = Plant(CALM, scene, seed=k)
+        drive(single, (k,))
+        assert np.abs(batch.chi[k] - single.chi).max() < 1e-12
+        assert [(t, kind) for t, kind, d in batch.events if d["trial"] == (k,)] == [(t, kind) for t, kind, _ in single.events]
+    assert [kind for _, kind, d in batch.events if d["trial"] == (0,)] == ["liftoff", "touchdown"]
+
+
+def _thrusts(plant: Plant, trials, shares) -> np.ndarray:
+    """Each trial's rotor thrusts: its share of the weight, a little more on the front rotors so
+    that it tilts and slides as it lands."""
+    rows = np.array([[1.002, 0.998, 1.002, 0.998]]) * np.array([[shares[k]] for k in trials]) * WEIGHT_N / 4.0
+    return rows if plant.batch_shape else rows[0]
+
+
 def test_trials_of_a_batch_may_not_differ_in_what_they_share():
     cfgs, scenes, truths, _ = _trials_that_differ(Scene(objects=(OBJECT,)))
     with pytest.raises(ConfigError, match="one per trial"):
