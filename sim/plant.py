@@ -860,6 +860,9 @@ class Plant:
         self._held_object = np.where(mask, -1, self._held_object)
         self._held_mass_kg = np.where(mask, 0.0, self._held_mass_kg)
         self._held_inertia_kgm2 = np.where(np.asarray(mask)[..., None], 0.0, self._held_inertia_kgm2)
+        # nothing left in the rotors' wake either, though another trial of the batch still holds its object
+        self._held_diameter_m = np.where(mask, 0.0, self._held_diameter_m)
+        self._held_length_m = np.where(mask, 0.0, self._held_length_m)
         self._set_model()
 
     def _land_fallen_objects(self) -> None:

@@ -328,6 +328,9 @@ def test_batch_grasp_matches_single_trial_per_trial():
     assert m[0, 0, 0] - m[1, 0, 0] == pytest.approx(OBJECT.mass_kg)
 
 
+DIFFERING_TRUTHS = [randomized_truth(CFG, seed) for seed in (1, 2, 3)]
+
+
 def _trials_that_differ(scene: Scene):
     """Three trials as a sweep draws them: their own true vehicle, draught, gusts, and the object
     moved and weighing its own; the third one's lies beyond the band's reach."""
@@ -339,17 +342,17 @@ def _trials_that_differ(scene: Scene):
         moved = tuple(dataclasses.replace(o, centre_enu_m=(o.centre_enu_m[0] + dx, o.centre_enu_m[1] + dy, o.centre_enu_m[2]),
                                           mass_kg=mass_kg) for o in scene.objects)
         scenes.append(dataclasses.replace(scene, objects=moved))
-    return cfgs, scenes, [randomized_truth(CFG, seed) for seed in (1, 2, 3)], np.array([5, 6, 7])
+    return cfgs, scenes, DIFFERING_TRUTHS, np.array([5, 6, 7])
 
 
 def _each_trial_flies_as_its_own_plant(scene: Scene, drive) -> list[list[str]]:
     cfgs, scenes, truths, seeds = _trials_that_differ(scene)
     batch = Plant(cfgs, scenes, seed=seeds, batch_shape=(3,), truth=truths)
-    drive(batch, truths)
+    drive(batch, (0, 1, 2))
     kinds_per_trial = []
     for k, (c, s, t) in enumerate(zip(cfgs, scenes, truths)):
         single = Plant(c, s, seed=int(seeds[k]), truth=t)
-        drive(single, [t])
+        drive(single, (k,))
         assert np.abs(batch.chi[k] - single.chi).max() < 1e-12
         assert np.abs(batch.dchi[k] - single.dchi).max() < 1e-12
         assert [(t_s, kind) for t_s, kind, d in batch.events if d["trial"] == (k,)] == \
@@ -358,20 +361,29 @@ def _each_trial_flies_as_its_own_plant(scene: Scene, drive) -> list[list[str]]:
     return kinds_per_trial
 
 
-def _weights_n(plant: Plant, truths, share: float) -> np.ndarray:
+def _weights_n(plant: Plant, trials, share: float) -> np.ndarray:
     """Each rotor's thrust command: ``share`` of each trial's true weight, a quarter per rotor."""
-    weights = np.array([share * t.total_mass_kg * 9.80665 / 4.0 for t in truths])
+    weights = np.array([share * DIFFERING_TRUTHS[k].total_mass_kg * 9.80665 / 4.0 for k in trials])
     return np.repeat(weights[:, None], 4, 1) if plant.batch_shape else np.full(4, weights[0])
+
+
+def _each_own(plant: Plant, trials, values) -> np.ndarray:
+    """Trial k's entry of ``values`` for each trial flown (an array over a batch, one value alone)."""
+    picked = np.array([values[k] for k in trials], dtype=float)
+    return picked if plant.batch_shape else picked[0]
 
 
 def test_a_batch_of_different_trials_grasps_and_releases_as_each_trial_alone():
     """Per-trial truths, winds and objects in one batch: each trial's grasp, release and landing
-    happen at the ticks of the same trial flown alone, its state within the last bits."""
-    def drive(plant: Plant, truths) -> None:
+    happen at the ticks of the same trial flown alone, its state within the last bits. The
+    first lets its object go while the second still holds its own in the rotors' wake."""
+    def drive(plant: Plant, trials) -> None:
         grasp(plant, 250)
-        plant.set_rotor_thrust_cmd(_weights_n(plant, truths, 0.6))  # wind and ground effect on a lightened vehicle
+        plant.set_rotor_thrust_cmd(_weights_n(plant, trials, 0.6))  # wind and ground effect on a lightened vehicle
         plant.step(200)
-        plant.set_spool_duty(1.0)
+        plant.set_spool_duty(_each_own(plant, trials, [1.0, 0.0, 1.0]))
+        plant.step(800)
+        plant.set_spool_duty(_each_own(plant, trials, [0.0, 1.0, 0.0]))
         plant.step(800)
         plant.set_spool_duty(0.0)
         plant.step(100)
@@ -387,8 +399,8 @@ def test_a_batch_of_different_vehicles_in_gusts_flies_as_each_vehicle_alone():
     rotor lags, mass and gusts tip it its own way, and the batch follows every one of them."""
     finals = []
 
-    def drive(plant: Plant, truths) -> None:
-        plant.set_rotor_thrust_cmd(_weights_n(plant, truths, 1.0))
+    def drive(plant: Plant, trials) -> None:
+        plant.set_rotor_thrust_cmd(_weights_n(plant, trials, 1.0))
         plant.step(1100)  # past one block of pre-drawn gust noise
         finals.append(plant.chi)
 
