@@ -63,11 +63,14 @@ class BatchLockstep:
         self.world = world
         self._waiting: dict[int, tuple[float, asyncio.Future]] = {}
         self._flying = set(range(world.batch_shape[0]))
+        self.failure: Exception | None = None  # why the world could not step: every trial's sleep raises it
 
     def clock(self, trial: int) -> "TrialClock":
         return TrialClock(self, trial)
 
     async def sleep_until(self, trial: int, deadline_s: float) -> None:
+        if self.failure is not None:
+            raise self.failure
         future = asyncio.get_running_loop().create_future()
         self._waiting[trial] = (deadline_s, future)
         self._advance()
@@ -81,16 +84,25 @@ class BatchLockstep:
 
     def _advance(self) -> None:
         waiting = self._waiting
-        if not waiting or len(waiting) < len(self._flying):
+        if self.failure is not None or not waiting or len(waiting) < len(self._flying):
             return
         world = self.world
-        world.step_to(min(deadline for deadline, _ in waiting.values()))
+        try:
+            world.step_to(min(deadline for deadline, _ in waiting.values()))
+        except Exception as exc:  # the world is every trial's: none of them can go on in it
+            self.failure = exc
+            for _, future in waiting.values():
+                if not future.done():
+                    future.set_exception(exc)
+            waiting.clear()
+            return
         reached = world.t_s + 0.5 * world.physics_dt_s  # as far as step_to goes for a deadline
         for trial in sorted(waiting):
             deadline, future = waiting[trial]
             if deadline <= reached:
                 del waiting[trial]
-                future.set_result(None)
+                if not future.done():  # (a trial's task cancelled while it waited)
+                    future.set_result(None)
 
 
 class TrialClock:

@@ -211,7 +211,8 @@ class MocapSensor:
             latest = PoseSample(
                 t_s=np.where(seen, frame.t_s, latest.t_s), pos_enu_m=np.where(seen[..., None], frame.pos_enu_m, latest.pos_enu_m),
                 q_wxyz=np.where(seen[..., None], frame.q_wxyz, latest.q_wxyz), tracking_valid=latest.tracking_valid | seen,
-                latency_s=latest.latency_s, frame_number=np.where(seen, frame.frame_number, latest.frame_number))
+                latency_s=np.where(seen, frame.latency_s, latest.latency_s),
+                frame_number=np.where(seen, frame.frame_number, latest.frame_number))
         self._latest = latest
         while queue and np.all(queue[0].t_s + queue[0].latency_s <= t):  # every trial has seen it
             queue.popleft()

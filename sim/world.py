@@ -38,8 +38,8 @@ from typing import Sequence
 import numpy as np
 
 from companion import frames
-from companion.config import VehicleConfig
-from companion.errors import ConfigError
+from companion.config import VehicleConfig, with_changes
+from companion.errors import ConfigError, InputRejected
 from companion.types import (
     ActuatorSetpoint,
     AttitudeSetpoint,
@@ -324,6 +324,11 @@ class SimWorld:
         truths = [t if t is not None else nominal_truth(c) for t, c in zip(_one_per_trial("truth", truth, count, shape), cfgs)]
         seeds = [int(seed) + k for k in range(count)] if np.ndim(seed) == 0 else _one_per_trial("seed", list(seed), count, shape)
         self.cfg = cfg = cfgs[0]  # the nominal vehicle: what the autopilot stand-in is configured for
+        for k, other in enumerate(cfgs):
+            if other is not cfg and with_changes(other, sim=with_changes(other.sim, wind=cfg.sim.wind,
+                                                                          mocap=cfg.sim.mocap)) != cfg:
+                raise ConfigError(f"cfg[{k}] differs from cfg[0] outside sim.wind and sim.mocap: the trials of a "
+                                  "batch share the vehicle file, the autopilot and every other sensor")
         self.truths = tuple(truths)
         rngs = [np.random.default_rng(int(s)) for s in seeds]
         plant_seeds = [int(rng.integers(2 ** 31)) for rng in rngs]
@@ -495,35 +500,35 @@ class SimWorld:
     # --- readings (a world without a batch: its lane's) ----------------------------------------
 
     def telemetry(self) -> VehicleTelemetry:
-        return self._lanes[0].telemetry()
+        return self.lane().telemetry()
 
     def imu(self) -> ImuSample | None:
-        return self._lanes[0].imu()
+        return self.lane().imu()
 
     def mocap(self) -> PoseSample | None:
-        return self._lanes[0].mocap()
+        return self.lane().mocap()
 
     def true_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._lanes[0].true_pose()
+        return self.lane().true_pose()
 
     def set_joint_goal(self, mode: JointMode, value: np.ndarray) -> None:
-        self._lanes[0].set_joint_goal(mode, value)
+        self.lane().set_joint_goal(mode, value)
 
     @property
     def servo_angle_rad(self) -> np.ndarray:
-        return self._lanes[0].servo_angle_rad
+        return self.lane().servo_angle_rad
 
     def joint_state(self) -> JointState:
-        return self._lanes[0].joint_state()
+        return self.lane().joint_state()
 
     def set_spool_duty(self, duty: float) -> None:
-        self._lanes[0].set_spool_duty(duty)
+        self.lane().set_spool_duty(duty)
 
     def spool_state(self) -> SpoolState:
-        return self._lanes[0].spool_state()
+        return self.lane().spool_state()
 
     def grasp_truth(self) -> dict:
-        return self._lanes[0].grasp_truth()
+        return self.lane().grasp_truth()
 
 
 def _one_per_trial(name: str, value, count: int, shape: tuple[int, ...]) -> list:
@@ -655,6 +660,8 @@ class Lane:
             w.plant.set_joint_goal(mode, goal)
             w.joint_goal = (mode, goal)
             return
+        if goal.shape != (2,):
+            raise InputRejected(f"joint goal has shape {goal.shape}: one trial's is (2,)")
         require_finite_array("joint goal", goal)
         modes, goals = w.joint_goal
         modes[self.trial], goals[self.trial] = mode.value, goal
@@ -676,7 +683,7 @@ class Lane:
         if self.trial is None:
             w.plant.set_spool_duty(float(duty))
             return
-        w._spool_duty[self.trial] = float(duty)
+        w._spool_duty[self.trial] = float(np.clip(require_finite_array("spool duty", duty), -1.0, 1.0))
         w.commands_changed = True
 
     def grasp_truth(self) -> dict:

@@ -198,7 +198,9 @@ def fly_chunk(plan: SweepPlan, controller: str, indices: Sequence[int]) -> list[
 
 def fly_batch(plan: SweepPlan, controller: str, indices: Sequence[int]) -> list[dict]:
     """A worker's task on the batched engine: several trials side by side, in one world of a
-    batch, each flown by its own session on one event loop (``wiring.trial_batch``)."""
+    batch, each flown by its own session on one event loop (``wiring.trial_batch``). A trial's
+    own error ends that trial only; one the shared world raises (no trial can fly on in it) has
+    every trial of the chunk flown alone instead, each to its own result or error."""
     from companion.app.wiring import trial_batch, trial_conditions
 
     cfg, mission = plan.vehicle_for(controller), plan.mission
@@ -220,6 +222,8 @@ def fly_batch(plan: SweepPlan, controller: str, indices: Sequence[int]) -> list[
         return await asyncio.gather(*(fly(k, backend) for k, backend in enumerate(batch.backends)))
 
     results = asyncio.run(side_by_side())
+    if batch.lockstep.failure is not None:  # the shared world broke down: each trial flies alone, as on `processes`
+        return fly_chunk(plan, controller, indices)
     return [_flown(plan, controller, index, cond, result, backend)
             for index, cond, result, backend in zip(indices, conditions, results, batch.backends)]
 

@@ -73,8 +73,9 @@ def test_one_process_and_a_loopback_dask_cluster_agree_trial_by_trial(sweeps):
 
 def test_the_batched_engine_flies_the_same_trials_side_by_side(sweeps):
     """One world of the three trials, each flown by its own session: the same outcome, the same
-    ticks, the same grasp and release instants and the same draws; the RMS figures differ only
-    by the rounding of the batch's numpy arrays against one trial's Python floats (README)."""
+    ticks and the same draws; the RMS figures differ only by the rounding of the batch's numpy
+    arrays against one trial's Python floats. (Hover has no object: the README's 30 pick-and-place
+    trials, measured the same way, cover the grasp and the release.)"""
     by_processes, _ = sweeps["processes"]
     batched, _ = sweeps["batched"]
     assert (batched["engine"], batched["workers"]) == ("batched", 1)

@@ -169,8 +169,13 @@ def test_a_batch_of_trackers_sees_each_trial_as_its_own_tracker_would():
         for t0, t1 in trial_windows:
             if not math.isnan(t0):
                 single.force_dropout(t0, t1)
+    later = [with_changes(c, latency_s=0.03 - 0.01 * k) for k, c in enumerate(cfgs)]
     for k in range(400):
         t = k * PHYSICS_DT_S
+        if k == 250:  # new settings mid-run: the frames captured from now on carry them
+            batch.configure(later)
+            for single, cfg in zip(singles, later):
+                single.configure(cfg)
         pos = np.array([[t, 0.0, 1.0], [0.0, -t, 1.0], [0.5 * t, t, 2.0]])
         q = frames.euler_zyx_to_quat(np.array([[0.1 * t, 0.0, 0.0], [0.0, 0.2, -t], [0.0, 0.0, 3.0]]))
         batch.record(t, pos, q)

@@ -3,16 +3,19 @@ latency and dropouts, arming and mode changes at its own times, flies as that tr
 
 from __future__ import annotations
 
+import asyncio
+
 import numpy as np
 import pytest
 
 from companion import frames
-from companion.config import load_vehicle
-from companion.errors import ConfigError
+from companion.config import load_vehicle, with_changes
+from companion.errors import ConfigError, InputRejected
 from companion.types import AttitudeSetpoint, FlightMode, JointMode
 from sim.gripper import SceneObject
 from sim.plant import Scene
 from sim.trials import draw_trial, trial_config, trial_scene, trial_world
+from sim.devices import BatchLockstep
 from sim.world import SimWorld
 
 CFG = load_vehicle()
@@ -89,10 +92,75 @@ def test_a_batch_world_says_what_it_shares_and_what_it_does_not():
     batch = SimWorld(CFG, Scene(), seed=3, batch_shape=(2,))
     with pytest.raises(ConfigError, match="commanders"):
         batch.commander
-    with pytest.raises(ConfigError, match="lanes"):
-        batch.lane()
+    for reading in (batch.lane, batch.telemetry, batch.mocap):  # a batch has no one trial's world to read
+        with pytest.raises(ConfigError, match="lanes"):
+            reading()
     with pytest.raises(ConfigError, match="one per trial"):
         SimWorld([CFG, CFG, CFG], Scene(), batch_shape=(2,))
+    noisy = with_changes(CFG, sim=with_changes(CFG.sim, imu=with_changes(CFG.sim.imu, gyro_noise_rad_s=0.03)))
+    with pytest.raises(ConfigError, match=r"cfg\[1\] differs .* sim.wind and sim.mocap"):
+        SimWorld([CFG, noisy], Scene(), batch_shape=(2,))
+
+
+def test_a_lane_refuses_a_bad_command_at_once_and_keeps_the_last_good_one():
+    batch = SimWorld(CFG, Scene(), seed=3, batch_shape=(2,))
+    before = [v.copy() for v in batch.joint_goal]
+    with pytest.raises(InputRejected, match=r"shape \(3,\)"):
+        batch.lane(0).set_joint_goal(JointMode.CURRENT, np.zeros(3))
+    with pytest.raises(InputRejected, match="joint goal"):
+        batch.lane(0).set_joint_goal(JointMode.CURRENT, np.array([0.0, np.nan]))
+    with pytest.raises(InputRejected, match="spool duty"):
+        batch.lane(1).set_spool_duty(float("nan"))
+    assert all(np.array_equal(a, b) for a, b in zip(batch.joint_goal, before))
+    batch.step_to(0.05)  # the world goes on
+    assert batch.t_s == pytest.approx(0.05)
+
+
+def test_the_lockstep_keeps_each_trials_clock_as_its_own_world_would():
+    """Trials sleeping to deadlines of their own: each wakes at the physics step its own world's
+    lockstep clock would reach; a finished trial holds no one up; a world that cannot step raises
+    in every trial still waiting."""
+    batch = SimWorld(CFG, Scene(), seed=3, batch_shape=(3,))
+    lockstep = BatchLockstep(batch)
+    periods = (0.01, 0.0137, 0.005)
+    woke: dict[int, list[tuple[float, float]]] = {0: [], 1: [], 2: []}  # (deadline, woken at)
+
+    async def trial(k: int, until_s: float) -> None:
+        clock = lockstep.clock(k)
+        try:
+            while clock.now_s() < until_s:
+                deadline = clock.now_s() + periods[k]
+                await clock.sleep_until(deadline)
+                woke[k].append((deadline, clock.now_s()))
+        finally:
+            lockstep.finished(k)
+
+    async def main():
+        await asyncio.gather(trial(0, 0.2), trial(1, 0.2), trial(2, 0.05))
+
+    asyncio.run(main())
+    dt = batch.physics_dt_s
+    for k, wakes in woke.items():
+        assert wakes and all(abs(t - round(deadline / dt) * dt) < 1e-9 for deadline, t in wakes), k
+    assert woke[2][-1][1] < 0.06 and woke[0][-1][1] >= 0.2  # the short trial left; the others went on
+
+    broken = SimWorld(CFG, Scene(), seed=3, batch_shape=(2,))
+    broken.plant._q[0][1] = np.nan  # trial 1's state is lost: the world can step no trial on
+    failing = BatchLockstep(broken)
+
+    async def sleeper(k: int):
+        try:
+            await failing.clock(k).sleep_until(0.01)
+        except InputRejected as exc:
+            return exc
+        finally:
+            failing.finished(k)
+
+    async def both():
+        return await asyncio.gather(sleeper(0), sleeper(1))
+
+    errors = asyncio.run(both())
+    assert all(isinstance(e, InputRejected) for e in errors) and failing.failure is errors[0]
 
 
 def test_the_trials_of_a_batch_world_drive_their_joints_each_in_its_own_mode():
