@@ -673,16 +673,21 @@ class Plant:
         from_shoulder = (from_elbow[0] - p.link1_length_m * s1, from_elbow[1] - p.link1_length_m * c1)
         return (p.shoulder_offset_m[0] + from_shoulder[0], p.shoulder_offset_m[2] + from_shoulder[1]), from_shoulder, from_elbow
 
-    def _near_objects(self, tip) -> list[int]:
-        """Objects whose bounding sphere the band centre is near, in some trial."""
+    def _near_objects(self, tip) -> list[tuple[int, object]]:
+        """Objects whose bounding sphere the band centre is near, in some trial: (index, in which
+        trials it is near and still there)."""
         reach = 0.5 * self.cfg.gripper.band_length_m + NEAR_MARGIN_M
         near = []
         for i, obj in enumerate(self._objects):
             d2 = sum((t - c) ** 2 for t, c in zip(tip, self._object_centres_enu_m[i]))
             r = math.hypot(0.5 * obj.length_m, obj.radius_m) + reach
             inside = d2 < r * r
-            if np.any(inside & self._present[i]) if self.batch_shape else (inside and bool(self._present[i])):
-                near.append(i)
+            if self.batch_shape:
+                here = inside & self._present[i]
+                if np.any(here):
+                    near.append((i, here))
+            elif inside and bool(self._present[i]):
+                near.append((i, True))
         return near
 
     def _gripper_stage(self, trig, rot, omega):
@@ -774,17 +779,18 @@ class Plant:
 
     def _contact(self, near, tip, r_band, tip_vel) -> BandContact:
         """The band's contact with the near objects still present (per trial, the one pressing hardest)."""
-        best, best_index = None, None
-        for i in near:
+        best, best_index, best_near = None, None, None
+        for i, here in near:
             c = band_contact(tip, r_band, tip_vel, self._objects[i], self.cfg.gripper, self._object_centre_arrays[i])
-            present = self._present[i]
-            c = _masked(c, present)
+            c = _masked(c, here)  # an object not near a trial is none of that trial's, as when it flies alone
             if best is None:
-                best, best_index = c, np.where(np.asarray(c.in_contact), i, -1)
+                best, best_index, best_near = c, np.where(np.asarray(c.in_contact), i, -1), here
             else:
-                better = np.asarray(c.normal_force_n) > np.asarray(best.normal_force_n)
+                # the first object near a trial stands until one presses harder, as alone
+                better = (np.asarray(c.normal_force_n) > np.asarray(best.normal_force_n)) | (here & ~np.asarray(best_near))
                 best = _select(better, c, best)
                 best_index = np.where(better, i, best_index)
+                best_near = best_near | here
         self._contact_object = np.asarray(best_index)
         return best
 
@@ -1112,7 +1118,7 @@ def _cheeseman_bennett(ops, radius_m, height_m):
 
 
 def _masked(contact: BandContact, present) -> BandContact:
-    """No contact where the object is not in the world (grasped away in that trial)."""
+    """No contact where the object is not there for a trial (grasped away, or not near it)."""
     present = np.asarray(present)
     if np.all(present):
         return contact

@@ -454,3 +454,18 @@ def test_non_finite_commands_are_rejected():
         plant.set_rotor_thrust_cmd([1.0, float("nan"), 1.0, 1.0])
     with pytest.raises(InputRejected):
         plant.set_joint_goal(JointMode.POSITION, [0.0, float("inf")])
+
+
+def test_each_trial_of_a_batch_grasps_its_own_object_of_two():
+    """Two objects, each trial with the other one under its band: each grasps as it would alone,
+    though the other trial's object is the nearer one to the other trial."""
+    far = dataclasses.replace(OBJECT, centre_enu_m=(3.0, 2.0, 0.03))
+    scenes = [Scene(objects=(OBJECT, far)), Scene(objects=(far, OBJECT))]
+    batch = Plant(CALM, scenes, batch_shape=(2,))
+    grasp(batch, 400)
+    for k, scene in enumerate(scenes):
+        single = Plant(CALM, scene, seed=k)
+        grasp(single, 400)
+        assert np.abs(batch.chi[k] - single.chi).max() < 1e-12
+        assert [(t, kind) for t, kind, d in batch.events if d["trial"] == (k,)] == [(t, kind) for t, kind, _ in single.events]
+        assert "closed_holding" in kinds(single)
