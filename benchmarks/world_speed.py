@@ -20,7 +20,7 @@ from companion import frames
 from companion.config import load_vehicle
 from companion.types import AttitudeSetpoint, FlightMode
 from sim.plant import Scene
-from sim.trials import draw_trial, trial_config, trial_scene, trial_world
+from sim.trials import draw_trial, trial_world, trials_world
 from sim.world import SimWorld
 
 CFG = load_vehicle()
@@ -29,10 +29,7 @@ TICK_S = 0.01
 
 def _world(size: int):
     conds = [draw_trial(CFG, Scene(), seed) for seed in range(size)]
-    if size == 1:
-        return trial_world(CFG, Scene(), conds[0])
-    return SimWorld([trial_config(CFG, c) for c in conds], [trial_scene(Scene(), c) for c in conds],
-                    seed=[c.seed for c in conds], truth=[c.truth for c in conds], batch_shape=(size,))
+    return trial_world(CFG, Scene(), conds[0]) if size == 1 else trials_world(CFG, Scene(), conds)
 
 
 def _lanes(world: SimWorld):

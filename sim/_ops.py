@@ -9,6 +9,7 @@ import math
 import numpy as np
 
 from companion import frames
+from companion.errors import ConfigError, field_error
 
 
 class FloatOps:
@@ -83,3 +84,21 @@ class ArrayOps:
     @staticmethod
     def stack(shape, *components) -> np.ndarray:
         return frames.stack_components(shape, *components)
+
+
+def one_per_trial(name: str, value, shape: tuple[int, ...], kind: type | None = None, shared: bool = True) -> list:
+    """``value`` as a list: ``[value]`` when it is one for every trial (None, a ``kind``, or no
+    list or tuple; only if ``shared`` may a batch have one), else its entries, one per trial of the
+    flattened batch ``shape``, each a ``kind`` when one is given."""
+    count = math.prod(shape)
+    if value is None or (isinstance(value, kind) if kind is not None else not isinstance(value, (list, tuple))):
+        if shared or not shape:
+            return [value]
+        raise ConfigError(f"{name}: one given for a batch of {count}: must be one per trial")
+    items = list(value)
+    if not shape or len(items) != count:
+        raise ConfigError(f"{name}: {len(items)} entries given: must be one or, for a batch, one per trial ({count})")
+    for i, item in enumerate(items):
+        if kind is not None and not isinstance(item, kind):
+            raise field_error(f"{name}[{i}]", item, f"must be a {kind.__name__}")
+    return items

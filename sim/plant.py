@@ -98,7 +98,7 @@ from companion.model import ModelParams, UamModel, per_trial
 from companion.types import Chi, JointMode, ObjectPose
 from companion.validation import finite_float, finite_vector, require_finite_array
 
-from ._ops import ArrayOps, FloatOps
+from ._ops import ArrayOps, FloatOps, one_per_trial
 from .gripper import BandContact, BandState, GripperModel, SceneObject, SpoolModel, band_contact
 from .truth import TruthVehicle, nominal_truth
 
@@ -1028,21 +1028,8 @@ class Plant:
 def _trial_inputs(cfg, scene, truth, shape: tuple[int, ...]):
     """``cfg``, ``scene`` and ``truth`` as lists of equal length: one entry shared by every trial,
     or one per trial of the flattened batch; checked to differ only where trials may."""
-    count = math.prod(shape)
-
-    def listed(name: str, value, kind: type) -> list:
-        if value is None or isinstance(value, kind):
-            return [value]
-        items = list(value)
-        if not shape or len(items) != count:
-            raise ConfigError(f"{name}: {len(items)} entries given: must be one {kind.__name__} or, "
-                              f"for a batch, one per trial ({count})")
-        for i, item in enumerate(items):
-            if not isinstance(item, kind):
-                raise field_error(f"{name}[{i}]", item, f"must be a {kind.__name__}")
-        return items
-
-    cfgs, scenes, truths = listed("cfg", cfg, VehicleConfig), listed("scene", scene, Scene), listed("truth", truth, TruthVehicle)
+    cfgs, scenes, truths = (one_per_trial(name, value, shape, kind) for name, value, kind in
+                            (("cfg", cfg, VehicleConfig), ("scene", scene, Scene), ("truth", truth, TruthVehicle)))
     length = max(len(cfgs), len(scenes), len(truths))
     cfgs, scenes, truths = (items * length if len(items) == 1 else items for items in (cfgs, scenes, truths))
     truths = [t if t is not None else nominal_truth(c) for t, c in zip(truths, cfgs)]

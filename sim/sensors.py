@@ -23,25 +23,9 @@ from companion.model import per_trial
 from companion.types import ImuSample, PoseSample
 from companion.validation import require_finite_array
 
+from ._ops import one_per_trial
+
 _TIME_EPS_S = 1e-9  # sample instants on a k/rate grid are compared with this tolerance
-
-
-def _per_trial_configs(name: str, cfg, shape: tuple[int, ...]) -> list:
-    """One sensor section for every trial, or one per trial of a batch."""
-    if not isinstance(cfg, (list, tuple)):
-        return [cfg]
-    count = math.prod(shape)
-    if not shape or len(cfg) != count:
-        raise ConfigError(f"{name}: {len(cfg)} entries given: must be one section or, for a batch, one per trial ({count})")
-    return list(cfg)
-
-
-def _per_trial_rngs(rng, shape: tuple[int, ...]) -> list[np.random.Generator]:
-    """One random stream per trial: a single trial's own, or one per trial of a batch."""
-    rngs = [rng] if isinstance(rng, np.random.Generator) else list(rng)
-    if len(rngs) != math.prod(shape):
-        raise ConfigError(f"rng: {len(rngs)} random streams given for a batch of {math.prod(shape)}: one per trial")
-    return rngs
 
 
 class MocapSensor:
@@ -66,7 +50,7 @@ class MocapSensor:
     def __init__(self, cfg: MocapSensorConfig | Sequence[MocapSensorConfig], rng: np.random.Generator | Sequence[np.random.Generator],
                  enabled: bool = True, batch_shape: tuple[int, ...] = ()):
         self.batch_shape = shape = tuple(int(n) for n in batch_shape)
-        self._rngs = _per_trial_rngs(rng, shape)
+        self._rngs = one_per_trial("rng", rng, shape, np.random.Generator, shared=False)
         self.enabled = enabled
         self.configure(cfg)
         self.period_s = 1.0 / self.cfg.rate_hz
@@ -87,7 +71,7 @@ class MocapSensor:
     def configure(self, cfg: MocapSensorConfig | Sequence[MocapSensorConfig]) -> None:
         """The settings from now on (one section, or one per trial of a batch); the frame rate stays."""
         shape = self.batch_shape
-        cfgs = _per_trial_configs("mocap cfg", cfg, shape)
+        cfgs = one_per_trial("mocap cfg", cfg, shape, MocapSensorConfig)
         rate_hz = getattr(self, "cfg", cfgs[0]).rate_hz
         if any(c.rate_hz != rate_hz for c in cfgs):
             raise ConfigError(f"mocap cfg: rate_hz must stay {rate_hz:g} Hz, shared by every trial")
@@ -246,7 +230,7 @@ class ImuSensor:
         self.cfg = cfg
         self.enabled = enabled
         self.batch_shape = shape = tuple(int(n) for n in batch_shape)
-        self._rngs = _per_trial_rngs(rng, shape)
+        self._rngs = one_per_trial("rng", rng, shape, np.random.Generator, shared=False)
         self.period_s = 1.0 / cfg.rate_hz
 
         def drawn(draw, off: np.ndarray) -> np.ndarray:

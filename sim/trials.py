@@ -29,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -132,4 +132,12 @@ def trial_world(cfg: VehicleConfig, scene: Scene, cond: TrialConditions) -> SimW
     return world
 
 
-__all__ = ["TrialConditions", "draw_trial", "trial_config", "trial_scene", "trial_world"]
+def trials_world(cfg: VehicleConfig, scene: Scene, conds: Sequence[TrialConditions]) -> SimWorld:
+    """One world of a batch flying several trials side by side, each as :func:`trial_world` flies it."""
+    world = SimWorld([trial_config(cfg, c) for c in conds], [trial_scene(scene, c) for c in conds],
+                     seed=[c.seed for c in conds], truth=[c.truth for c in conds], batch_shape=(len(conds),))
+    world.dropouts_after_arming_s = [c.dropouts_s for c in conds]
+    return world
+
+
+__all__ = ["TrialConditions", "draw_trial", "trial_config", "trial_scene", "trial_world", "trials_world"]

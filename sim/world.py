@@ -55,6 +55,7 @@ from companion.types import (
 )
 from companion.validation import require_finite_array
 
+from ._ops import one_per_trial
 from .autopilot import Demand, DemandKind, Px4StandIn
 from .plant import Plant, Scene
 from .px4_estimator import Px4Estimator
@@ -319,10 +320,11 @@ class SimWorld:
         if len(shape) > 1:
             raise ConfigError(f"batch_shape = {shape}: a world's batch has one axis")
         count = shape[0] if shape else 1
-        cfgs = _one_per_trial("cfg", cfg, count, shape)
-        scenes = _one_per_trial("scene", scene, count, shape)
-        truths = [t if t is not None else nominal_truth(c) for t, c in zip(_one_per_trial("truth", truth, count, shape), cfgs)]
-        seeds = [int(seed) + k for k in range(count)] if np.ndim(seed) == 0 else _one_per_trial("seed", list(seed), count, shape)
+        cfgs, scenes, truths = (one_per_trial(name, value, shape, kind) for name, value, kind in
+                                (("cfg", cfg, VehicleConfig), ("scene", scene, Scene), ("truth", truth, TruthVehicle)))
+        cfgs, scenes, truths = (items * count if len(items) == 1 else items for items in (cfgs, scenes, truths))
+        truths = [t if t is not None else nominal_truth(c) for t, c in zip(truths, cfgs)]
+        seeds = [int(seed) + k for k in range(count)] if np.ndim(seed) == 0 else one_per_trial("seed", list(seed), shape)
         self.cfg = cfg = cfgs[0]  # the nominal vehicle: what the autopilot stand-in is configured for
         for k, other in enumerate(cfgs):
             if other is not cfg and with_changes(other, sim=with_changes(other.sim, wind=cfg.sim.wind,
@@ -481,14 +483,9 @@ class SimWorld:
             seen: set[int] = set()
             now, later = [], []
             arrival, delay = pending[0][2], pending[0][3]
-            for item in pending:
-                trial = item[0]
-                if trial in seen or item[2] != arrival or item[3] != delay:
-                    later.append(item)
-                    seen.add(trial)  # a trial's poses keep their order
-                else:
-                    now.append(item)
-                    seen.add(trial)
+            for item in pending:  # a trial's poses keep their order: its second waits for the next round
+                (later if item[0] in seen or item[2:] != (arrival, delay) else now).append(item)
+                seen.add(item[0])
             reached = np.zeros(self.batch_shape, dtype=bool)
             pos = np.zeros(self.batch_shape + (3,))
             q = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), self.batch_shape + (4,)).copy()
@@ -529,14 +526,6 @@ class SimWorld:
 
     def grasp_truth(self) -> dict:
         return self.lane().grasp_truth()
-
-
-def _one_per_trial(name: str, value, count: int, shape: tuple[int, ...]) -> list:
-    if not isinstance(value, (list, tuple)):
-        return [value] * count
-    if not shape or len(value) != count:
-        raise ConfigError(f"{name}: {len(value)} entries given: must be one or, for a batch, one per trial ({count})")
-    return list(value)
 
 
 class _LaneEstimator:

@@ -244,9 +244,13 @@ def _flown(plan: SweepPlan, controller: str, index: int, conditions, result, bac
 
 def chunks(indices: Sequence[int], workers: int) -> list[tuple[int, ...]]:
     """The trial indices, in their order, split into consecutive chunks, a few per worker."""
+    return split(indices, min(len(indices), workers * CHUNKS_PER_WORKER))
+
+
+def split(indices: Sequence[int], count: int) -> list[tuple[int, ...]]:
+    """``indices``, in their order, in ``count`` (at least one) consecutive chunks of near equal size."""
     indices = tuple(indices)
-    count = max(1, min(len(indices), workers * CHUNKS_PER_WORKER))
-    bounds = np.linspace(0, len(indices), count + 1).round().astype(int)
+    bounds = np.linspace(0, len(indices), max(1, count) + 1).round().astype(int)
     return [indices[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
@@ -434,10 +438,7 @@ class BatchedEngine(ProcessEngine):
     task = staticmethod(fly_batch)
 
     def chunks(self, indices: Sequence[int]) -> list[tuple[int, ...]]:
-        indices = tuple(indices)
-        count = max(min(len(indices), self.workers), math.ceil(len(indices) / BATCH_TRIALS_MAX), 1)
-        bounds = np.linspace(0, len(indices), count + 1).round().astype(int)
-        return [indices[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+        return split(indices, max(min(len(indices), self.workers), math.ceil(len(indices) / BATCH_TRIALS_MAX)))
 
 
 class DaskEngine:

@@ -117,14 +117,9 @@ class TrialBatch:
 def trial_batch(cfg: VehicleConfig, mission, conditions: Sequence) -> TrialBatch:
     """The in-process simulator flying several randomized trials (:func:`trial_conditions`) at once."""
     from sim.devices import BatchLockstep, SimArm, SimFlightLink, SimPoseSource, SimSpool
-    from sim.trials import trial_config, trial_scene
-    from sim.world import SimWorld
+    from sim.trials import trials_world
 
-    scene = scene_for(mission)
-    world = SimWorld([trial_config(cfg, c) for c in conditions], [trial_scene(scene, c) for c in conditions],
-                     seed=[c.seed for c in conditions], truth=[c.truth for c in conditions],
-                     batch_shape=(len(conditions),))
-    world.dropouts_after_arming_s = [c.dropouts_s for c in conditions]
+    world = trials_world(cfg, scene_for(mission), conditions)
     lockstep = BatchLockstep(world)
     backends = []
     for k, cond in enumerate(conditions):

@@ -14,7 +14,7 @@ from companion.errors import ConfigError, InputRejected
 from companion.types import AttitudeSetpoint, FlightMode, JointMode
 from sim.gripper import SceneObject
 from sim.plant import Scene
-from sim.trials import draw_trial, trial_config, trial_scene, trial_world
+from sim.trials import draw_trial, trial_world, trials_world
 from sim.devices import BatchLockstep
 from sim.world import SimWorld
 
@@ -54,9 +54,7 @@ def companion_tick(lane, trial: int, t: float, last_frame: dict) -> None:
 
 def test_each_trial_of_a_batch_world_flies_as_its_own_world():
     conds = [draw_trial(CFG, SCENE, seed, window_s=(0.0, 2.0)) for seed in (4, 5, 6)]
-    batch = SimWorld([trial_config(CFG, c) for c in conds], [trial_scene(SCENE, c) for c in conds],
-                     seed=[c.seed for c in conds], truth=[c.truth for c in conds], batch_shape=(3,))
-    batch.dropouts_after_arming_s = [c.dropouts_s for c in conds]
+    batch = trials_world(CFG, SCENE, conds)
     singles = [trial_world(CFG, SCENE, c) for c in conds]
     frames_seen: dict = {}
     single_frames = [dict() for _ in conds]
